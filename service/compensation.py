@@ -73,6 +73,9 @@ class BacklashCompensationParams:
 
 @dataclass
 class BacklashCompensator:
+    """The per-slider state: ``direction`` (±1, 0 before the first motion) and
+    ``offset_mm`` (mm), both (6,) in motor order (zero on the feed and rotation motors)."""
+
     params: BacklashCompensationParams
     direction: Array = field(default_factory=lambda: np.zeros(6))
     offset_mm: Array = field(default_factory=lambda: np.zeros(6))
@@ -83,11 +86,19 @@ class BacklashCompensator:
         if max(widths) == 0.0:
             return motors
         step = self.params.rate_mm_s * dt_s
+        band = self.params.deadband_mm_s
+        # Plain floats: four sliders, where numpy's per-element access and clip would cost
+        # more than the arithmetic.
+        rates = motor_rates.tolist()
+        direction = self.direction.tolist()
+        offset = self.offset_mm.tolist()
         for k, i in enumerate(BENDING_MOTORS):
-            if motor_rates[i] > self.params.deadband_mm_s:
-                self.direction[i] = 1.0
-            elif motor_rates[i] < -self.params.deadband_mm_s:
-                self.direction[i] = -1.0
-            target = 0.5 * widths[k] * self.direction[i]
-            self.offset_mm[i] += float(np.clip(target - self.offset_mm[i], -step, step))
+            if rates[i] > band:
+                direction[i] = 1.0
+            elif rates[i] < -band:
+                direction[i] = -1.0
+            target = 0.5 * widths[k] * direction[i]
+            offset[i] += min(max(target - offset[i], -step), step)
+        self.direction = np.array(direction)
+        self.offset_mm = np.array(offset)
         return np.asarray(motors, dtype=float) + self.offset_mm

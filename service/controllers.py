@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,11 +22,12 @@ from kinematics import LinearRows, ManipulatorParams
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class ControlInput:
+class ControlInput(NamedTuple):
     """One cycle's inputs. ``chi`` is the commanded configuration, ``p_fb_mm`` the feedback
     tip position (model, estimate or measurement, by loop mode), ``p_d_mm``/``v_d_mm_s`` the
-    reference and its velocity (the feed-forward)."""
+    reference and its velocity (the feed-forward); ``jacobian_chi`` ∂p/∂χ (3×6) at ``chi``
+    when the caller has it already (the loop computes it with the model tip), else None.
+    (A NamedTuple, not a dataclass: one is built every cycle.)"""
 
     t_s: float
     dt_s: float
@@ -38,10 +39,10 @@ class ControlInput:
     position: LinearRows
     velocity: LinearRows
     a_d_mm_s2: Array | None = None
+    jacobian_chi: Array | None = None
 
 
-@dataclass(frozen=True)
-class ControlOutput:
+class ControlOutput(NamedTuple):
     chi_dot: Array
     xdot_ref_mm_s: Array
     status: str
@@ -257,11 +258,13 @@ class QPController:
             p_ref = p_ref + self.law.lead_s * v_ref + self.law.lead2_s2 * inp.a_d_mm_s2
             v_ref = v_ref + self.law.lead_s * inp.a_d_mm_s2
         fb = self.law.gain_1_s * (p_ref - inp.p_fb_mm)
-        n = float(np.linalg.norm(fb))
+        n = math.sqrt(float(fb @ fb))
         if n > self.law.max_correction_mm_s:
             fb *= self.law.max_correction_mm_s / n
         xdot_ref = v_ref + fb
-        J = kinematics.position_jacobian_chi(self.params, inp.chi)
+        J = inp.jacobian_chi
+        if J is None:
+            J = kinematics.position_jacobian_chi(self.params, inp.chi)
         limits = self._step_limits(inp.position, inp.velocity)
         problem = qp.build(J, xdot_ref, inp.chi, inp.chi_dot_prev, inp.dt_s, limits, self.weights)
         res = self.solver.solve(problem)

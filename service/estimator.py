@@ -98,9 +98,16 @@ class TipEstimator:
         dt = max(t_s - self._t_prev, 0.0)
         self._t_prev = t_s
         prm = self.params
+        # Plain floats per axis (the same IEEE operations as on arrays, in the same order):
+        # numpy's per-call overhead on 3-vectors is most of this method's cost otherwise.
+        uu = u.tolist()
+        lag = self._lag.tolist()
         if prm.actuator_tau_s > 0.0:
-            self._lag = self._lag + (1.0 - math.exp(-dt / prm.actuator_tau_s)) * (u - self._lag)
+            k = 1.0 - math.exp(-dt / prm.actuator_tau_s)
+            lag = [lag[i] + k * (uu[i] - lag[i]) for i in range(3)]
+            self._lag = np.array(lag)
         else:
+            lag = uu
             self._lag = u
         if prm.plant_hz <= 0.0:
             self._pos = self._lag.copy()
@@ -109,10 +116,17 @@ class TipEstimator:
         # Semi-implicit Euler in sub-steps of at most 1/(20 ω) for accuracy at any rate.
         n = max(1, math.ceil(dt * w * 20.0))
         h = dt / n
+        pos = self._pos.tolist()
+        vel = self._vel.tolist()
+        ww = w * w
+        cz = 2.0 * prm.plant_damping * w
         for _ in range(n):
-            acc = w * w * (self._lag - self._pos) - 2.0 * prm.plant_damping * w * self._vel
-            self._vel = self._vel + h * acc
-            self._pos = self._pos + h * self._vel
+            for i in range(3):
+                acc = ww * (lag[i] - pos[i]) - cz * vel[i]
+                vel[i] = vel[i] + h * acc
+                pos[i] = pos[i] + h * vel[i]
+        self._vel = np.array(vel)
+        self._pos = np.array(pos)
         return self._pos.copy()
 
     def record_model(self, t_s: float, p_model_mm: Array) -> None:

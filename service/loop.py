@@ -24,7 +24,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,9 +67,9 @@ class HoldReference:
         return self.point_mm, np.zeros(3), np.zeros(3)
 
 
-@dataclass(frozen=True)
-class CycleRecord:
-    """Everything one cycle decided, for telemetry and metrics (plain arrays, mm/rad)."""
+class CycleRecord(NamedTuple):
+    """Everything one cycle decided, for telemetry and metrics (plain arrays, mm/rad).
+    (A NamedTuple, immutable like a frozen dataclass and cheaper to build every cycle.)"""
 
     cycle: int
     t_s: float
@@ -201,6 +201,10 @@ class ServoLoop:
         self.t_enabled_s = 0.0
         self.last_meas: TrackerSample | None = None
         self.on_record: Callable[[CycleRecord], None] | None = None
+        self._raw_sample: TrackerSample | None = None
+        self._base_sample: TrackerSample | None = None
+        # Per-cycle constant: the sent motors' speed bound (mm/s) with the check's tolerance.
+        self._speed_check = self._motor_speed_max * (1.0 - 1e-9)
         controller.reset(self.chi)
 
     # --- commands (the loop's owner calls these between cycles) ---------------------------
@@ -244,9 +248,15 @@ class ServoLoop:
     def _to_base(self, sample: TrackerSample | None) -> TrackerSample | None:
         if sample is None or sample.position_mm is None:
             return sample
+        # A tracker repeats its newest sample until the next frame (60 Hz against a 500 Hz
+        # loop): convert each sample once.
+        if sample is self._raw_sample and self._base_sample is not None:
+            return self._base_sample
         p = np.asarray(sample.position_mm, dtype=float)
         base = self._base_from_marker[:3, :3] @ p + self._base_from_marker[:3, 3]
-        return dataclasses.replace(sample, position_mm=base)
+        self._raw_sample = sample
+        self._base_sample = dataclasses.replace(sample, position_mm=base)
+        return self._base_sample
 
     # --- one cycle ---------------------------------------------------------------------------
 
@@ -287,8 +297,8 @@ class ServoLoop:
         if link_fault is not None and self.state.state is not OperatingState.FAULT:
             self.state.fault(f"actuator link: {link_fault}", t)
 
-        # 3. estimate
-        p_model = self.model_tip()
+        # 3. estimate (the Jacobian at the same χ comes with the tip, for the controller)
+        p_model, J = kinematics.tip_and_position_jacobian_chi(self.params, self.chi)
         self.estimator.record_model(t, p_model)
         closed = self.loop.feedback == "closed"
         p_fb = self.feedback_tip(p_model)
@@ -312,7 +322,8 @@ class ServoLoop:
             elif age > self.safety.stale_hold_s or self.estimator.samples_used == 0:
                 hold = hold or "tracker stale"
         if self.state.motion_allowed and hold is None:
-            err = float(np.linalg.norm(p_d - p_fb))
+            e = p_d - p_fb
+            err = math.sqrt(float(e @ e))
             if err > self.safety.max_tracking_error_mm:
                 self.state.fault(
                     f"tracking error {err:.2f} mm > {self.safety.max_tracking_error_mm} mm", t
@@ -334,6 +345,7 @@ class ServoLoop:
                         self.position_rows,
                         self.velocity_rows,
                         a_d,
+                        J,
                     )
                 )
             except Exception as exc:  # a controller bug must hold the robot, not crash it
@@ -361,9 +373,14 @@ class ServoLoop:
             self.chi = chi_prev
             motors = self.motors_sent
         v = violations(chi_prev, self.chi, self.position_rows)
-        # Speed is judged on what is sent (compensation included), against the full limits.
-        excess = np.abs(motors - self.motors_sent) / dt - self._motor_speed_max
-        v["speed"] = int(np.count_nonzero(excess > 1e-6 * (1.0 + self._motor_speed_max)))
+        # Speed is judged on what is sent (compensation included), against the full limits;
+        # first the common case, clearly inside (one comparison), then the exact count.
+        step_abs = np.abs(motors - self.motors_sent)
+        if (step_abs <= self._speed_check * dt).all():
+            v["speed"] = 0
+        else:
+            excess = step_abs / dt - self._motor_speed_max
+            v["speed"] = int(np.count_nonzero(excess > 1e-6 * (1.0 + self._motor_speed_max)))
         for kind, n in v.items():
             self.stats.violations[kind] += n
         if self.state.state is not OperatingState.FAULT:

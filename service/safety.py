@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,8 +21,7 @@ from kinematics import LinearRows
 Array = NDArray[np.float64]
 
 
-@dataclass(frozen=True)
-class Governed:
+class Governed(NamedTuple):
     """``chi_dot`` after scaling by ``alpha`` ∈ [0, 1]; ``limiting`` names the row that set
     alpha (``None`` when alpha = 1)."""
 
@@ -71,20 +71,34 @@ def scale_into_limits(
     The ratio test is exact for linear rows: for a row y = a·χ with y₀ inside [lo, hi] and
     rate r = a·χ̇ dt, α ≤ (hi − y₀)/r for r > 0 and α ≤ (lo − y₀)/r for r < 0.
     """
-    if not (np.all(np.isfinite(chi)) and np.all(np.isfinite(chi_dot)) and math.isfinite(dt_s)):
-        return Governed(np.zeros(6), 0.0, "non-finite input")
+    chi = np.asarray(chi, dtype=float)
+    chi_dot = np.asarray(chi_dot, dtype=float)
+    # NaN/inf propagate into the sums (plain floats: numpy's reductions cost more than the
+    # six additions); an overflowing sum of finite values takes the exact test.
+    if not (math.isfinite(sum(chi.tolist()) + sum(chi_dot.tolist())) and math.isfinite(dt_s)):
+        if not (np.isfinite(chi).all() and np.isfinite(chi_dot).all() and math.isfinite(dt_s)):
+            return Governed(np.zeros(6), 0.0, "non-finite input")
     y0 = position.A @ chi
     r = position.A @ chi_dot * dt_s
     v = velocity.A @ chi_dot
     y1 = y0 + r
+    # The common case: the step keeps every row (stricter than the test below: tried first
+    # because it needs no per-row maximum/minimum).
     if (
-        np.all(y1 <= np.maximum(position.upper, y0))
-        and np.all(y1 >= np.minimum(position.lower, y0))
-        and np.all(v <= velocity.upper)
-        and np.all(v >= velocity.lower)
+        (y1 <= position.upper).all()
+        and (y1 >= position.lower).all()
+        and (v <= velocity.upper).all()
+        and (v >= velocity.lower).all()
     ):
-        # The common case: the step already keeps every row (no row moves further out).
-        return Governed(np.asarray(chi_dot, dtype=float), 1.0, None)
+        return Governed(chi_dot, 1.0, None)
+    if (
+        (y1 <= np.maximum(position.upper, y0)).all()
+        and (y1 >= np.minimum(position.lower, y0)).all()
+        and (v <= velocity.upper).all()
+        and (v >= velocity.lower).all()
+    ):
+        # No row moves further out (a row already outside may move back).
+        return Governed(chi_dot, 1.0, None)
     # Per-row admissible fraction (inf where the row does not bind); a row already outside
     # its bound has zero room in the outward direction.
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -108,7 +122,7 @@ def scale_into_limits(
         alpha, limiting = float(vel[j]), velocity.names[j]
     # Shave a relative 1e-12 so rounding in χ + α χ̇ dt cannot land a hair outside.
     alpha = max(0.0, min(1.0, alpha * (1.0 - 1e-12) if alpha < 1.0 else 1.0))
-    return Governed(alpha * np.asarray(chi_dot, dtype=float), alpha, limiting)
+    return Governed(alpha * chi_dot, alpha, limiting)
 
 
 def violations(
@@ -117,7 +131,10 @@ def violations(
     """Position-limit violations of one commanded step, counted by kind (phi, d, bend,
     stroke). A row already violated at ``chi_prev`` counts only if the step made it worse."""
     out = {"phi": 0, "d": 0, "bend": 0, "stroke": 0}
-    res = position.residual(chi)
+    y = position.A @ np.asarray(chi, dtype=float)
+    if (y <= position.upper + tol).all() and (y >= position.lower - tol).all():
+        return out  # the common case: every row holds at chi (no residual above tol)
+    res = np.maximum(np.maximum(position.lower - y, y - position.upper), 0.0)
     res_prev = position.residual(chi_prev)
     for i in np.flatnonzero((res > tol) & (res > res_prev + tol)):
         name = position.names[i]
@@ -132,10 +149,11 @@ def first_non_finite(**values: object) -> str | None:
         if v is None:
             continue
         arr = np.asarray(v, dtype=float)
-        # NaN/inf propagate into the sum; only a finite overflow needs the exact check.
-        if math.isfinite(float(arr.sum())):
+        # NaN/inf propagate into the sum (of plain floats: cheaper than numpy's reduction
+        # for the loop's 3- and 6-vectors); only a finite overflow needs the exact check.
+        if math.isfinite(sum(arr.ravel().tolist())):
             continue
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             return name
     return None
 

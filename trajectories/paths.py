@@ -55,6 +55,10 @@ class LinePath:
                 "end_mm",
                 f"zero-length line: {self.start_mm.tolist()} -> {self.end_mm.tolist()}",
             )
+        # The servo loop asks for the direction every cycle: computed once (read-only).
+        u = (self.end_mm - self.start_mm) / self.length_mm
+        u.setflags(write=False)
+        object.__setattr__(self, "_direction", u)
 
     @property
     def length_mm(self) -> float:
@@ -63,7 +67,8 @@ class LinePath:
     @property
     def direction(self) -> FloatArray:
         """Unit direction u (dimensionless)."""
-        return (self.end_mm - self.start_mm) / self.length_mm
+        u: FloatArray = object.__getattribute__(self, "_direction")
+        return u
 
     @property
     def curvature_per_mm(self) -> float:

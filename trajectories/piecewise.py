@@ -111,6 +111,10 @@ class PiecewiseTrajectory:
         durations = np.array([seg.duration_s for seg in self.segments])
         self._t_start: FloatArray = np.concatenate(([0.0], np.cumsum(durations)[:-1]))
         self._t_start_list = [float(x) for x in self._t_start]
+        self._infos = tuple(
+            SegmentInfo(i, s.kind, s.label, t0, t0 + s.duration_s)
+            for i, (s, t0) in enumerate(zip(self.segments, self._t_start_list, strict=True))
+        )
         self.duration_s = float(np.sum(durations))
         self.start_mm: FloatArray = self.segments[0].start_mm.copy()
         self.end_mm: FloatArray = self.segments[-1].end_mm.copy()
@@ -158,16 +162,11 @@ class PiecewiseTrajectory:
     def segment_at(self, t_s: float) -> SegmentInfo:
         """The segment active at ``t_s`` (the first before 0, the last from the end on)."""
         t = float(t_s)
-        if not np.isfinite(t):
+        if not math.isfinite(t):
             raise TrajectoryError("t_s", f"must be finite, got {t_s!r}")
-        i = int(self._index(np.asarray(t)))
-        seg = self.segments[i]
-        t0 = float(self._t_start[i])
-        return SegmentInfo(i, seg.kind, seg.label, t0, t0 + seg.duration_s)
+        i = max(0, min(bisect.bisect_right(self._t_start_list, t) - 1, len(self.segments) - 1))
+        return self._infos[i]
 
     def segment_infos(self) -> tuple[SegmentInfo, ...]:
         """All segments in order with their time spans."""
-        return tuple(
-            SegmentInfo(i, s.kind, s.label, float(t0), float(t0) + s.duration_s)
-            for i, (s, t0) in enumerate(zip(self.segments, self._t_start, strict=True))
-        )
+        return self._infos
