@@ -18,6 +18,7 @@ acquisition time, so the tracker's latency does not bias w.
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -64,6 +65,20 @@ def _triangle(t: float, A: float, T: float) -> float:
     if t <= 3 * T:
         return A - A * (t - T) / T
     return -A + A * (t - 3 * T) / T
+
+
+def _interp(x: float, xs: list[float], ys: list[float]) -> float:
+    """``np.interp(x, xs, ys)`` for increasing ``xs``, by bisection on the lists (the same
+    arithmetic; np.interp would convert the whole, growing history at every sample)."""
+    j = bisect.bisect_right(xs, x) - 1
+    if j < 0:
+        return ys[0]
+    if j >= len(xs) - 1:
+        return ys[-1]
+    if xs[j] == x:
+        return ys[j]
+    slope = (ys[j + 1] - ys[j]) / (xs[j + 1] - xs[j])
+    return slope * (x - xs[j]) + ys[j]
 
 
 def width_from_stroke(cmd: Array, tip: Array, threshold_mm: float) -> tuple[float, float]:
@@ -150,7 +165,7 @@ def identify_hysteresis(
             if s.timestamp_s < t0:
                 continue
             p = Tb[:3, :3] @ np.asarray(s.position_mm, dtype=float) + Tb[:3, 3]
-            cmd_at.append(float(np.interp(s.timestamp_s, hist_t, hist_c)))
+            cmd_at.append(_interp(s.timestamp_s, hist_t, hist_c))
             tips.append(p)
         w, g = width_from_stroke(np.asarray(cmd_at), np.asarray(tips), prm.threshold_mm)
         widths.append(w)

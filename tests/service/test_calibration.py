@@ -2,10 +2,17 @@
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import kinematics
 from drivers.sim import PlantParams, SimulatedRobot, TrackerParams
-from service.calibration import CalibrationParams, identify_hysteresis, width_from_stroke
+from service.calibration import (
+    CalibrationParams,
+    _interp,
+    identify_hysteresis,
+    width_from_stroke,
+)
 
 
 def _play(cmd: np.ndarray, width: float) -> np.ndarray:
@@ -51,3 +58,18 @@ def test_identifies_the_simulated_hysteresis() -> None:
     assert np.corrcoef(w, total)[0, 1] > 0.8
     with pytest.raises(ValueError, match="amplitude_mm"):
         CalibrationParams(amplitude_mm=0.0)
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    st.lists(st.floats(1e-4, 1.0), min_size=2, max_size=40),
+    st.lists(st.floats(-2.0, 2.0), min_size=40, max_size=40),
+    st.floats(-0.5, 45.0),
+)
+def test_interp_equals_numpy(steps: list[float], values: list[float], x: float) -> None:
+    # The calibration's bisection interpolation must be np.interp exactly (bit for bit), at
+    # the knots, between them and outside.
+    xs = [float(v) for v in np.cumsum(steps)]
+    ys = values[: len(xs)]
+    for q in (x, xs[0], xs[-1], xs[len(xs) // 2], xs[0] - 1.0, xs[-1] + 1.0):
+        assert _interp(q, xs, ys) == float(np.interp(q, xs, ys))
