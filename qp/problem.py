@@ -461,6 +461,8 @@ def _invalid_problem(limits: StepLimits, reason: str, t0: int) -> Problem:
 
 
 def _as_input(value: ArrayLike, shape: tuple[int, ...], name: str) -> FloatArray | str:
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == shape:
+        return value  # the loop's case: no conversion, nothing to check
     try:
         a = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError):
@@ -510,8 +512,10 @@ def build(
         dt = float(dt_s)
     except (TypeError, ValueError):
         return _invalid_problem(limits, f"dt_s is not a number: {dt_s!r}", t0)
-    # One sum: NaN/inf propagate through it, so one test covers every input.
-    if not math.isfinite(float(np.concatenate((Ja.ravel(), va, ca, pa)).sum())):
+    # One sum (of plain floats, cheaper than numpy's for 33 numbers): NaN/inf propagate
+    # through it, so one test covers every input.
+    total = sum(Ja.ravel().tolist()) + sum(va.tolist()) + sum(ca.tolist()) + sum(pa.tolist())
+    if not math.isfinite(total):
         for name, a in (("J", Ja), ("xdot_ref", va), ("chi", ca), ("chi_dot_prev", pa)):
             if not np.isfinite(a).all():
                 return _invalid_problem(limits, f"{name} is not finite", t0)
@@ -632,12 +636,14 @@ def check_and_repair(problem: Problem, x_raw: FloatArray) -> Check:
     """Clip x into the coordinate box, check every hard row, and if one is broken by more
     than its tolerance, move x toward ``problem.anchor`` (feasible) by the largest factor
     s ∈ [0, 1] that meets every row exactly: x = anchor + s (x − anchor)."""
-    if x_raw.shape != (N_DOF,) or not math.isfinite(float(x_raw.sum())):
+    if x_raw.shape != (N_DOF,) or not math.isfinite(sum(x_raw.tolist())):
         return Check(np.zeros(N_DOF), (), (), False, False, "solver returned a non-finite x")
     x = np.minimum(np.maximum(x_raw, problem.l[:N_DOF]), problem.u[:N_DOF])
     ax, s_up, worst = _worst_slack(problem, x)
     wmin = float(worst.min()) if worst.size else 0.0
     if wmin >= -problem.min_tol:
+        if wmin > problem.limits.active_tolerance:
+            return Check(x, (), (), False, True, "")  # the common case: no row active
         return Check(x, _names_active(problem, s_up, worst), (), False, True, "")
     tol = problem.hard_tol
     bad = np.flatnonzero(worst < -tol)

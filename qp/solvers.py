@@ -71,7 +71,7 @@ def _finish(
         status = Status.LIMITED
     else:
         status = Status.OK
-    reason = "; ".join(r for r in (check.detail, braking) if r)
+    reason = f"{check.detail}; {braking}" if check.detail and braking else check.detail or braking
     return StepResult(
         chi_dot=check.chi_dot,
         status=status,
