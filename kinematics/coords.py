@@ -31,9 +31,10 @@ def check_config(x: ArrayLike, name: str) -> Array:
     arr = np.asarray(x, dtype=float)
     if arr.ndim == 0 or arr.shape[-1] != 6:
         raise InvalidConfiguration(f"{name} must have shape (6,) or (..., 6), got {arr.shape}")
-    # One reduction is the fast path (NaN/inf propagate into the sum); an overflowing sum of
+    # One reduction is the fast path (NaN/inf propagate into the sum; of plain floats for a
+    # single configuration, where numpy's reduction costs more); an overflowing sum of
     # finite values falls through to the exact check.
-    if math.isfinite(float(arr.sum())):
+    if math.isfinite(sum(arr.tolist()) if arr.ndim == 1 else float(arr.sum())):
         return arr
     if not np.all(np.isfinite(arr)):
         names = {"psi": PSI_NAMES, "motors": MOTOR_NAMES}.get(name, CHI_NAMES)

@@ -51,28 +51,6 @@ def arc_scalars(s: float) -> tuple[float, float, float, float, float]:
     )
 
 
-def _mm(A: Mat, B: Mat) -> Mat:
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
-    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = B
-    return (
-        (
-            a00 * b00 + a01 * b10 + a02 * b20,
-            a00 * b01 + a01 * b11 + a02 * b21,
-            a00 * b02 + a01 * b12 + a02 * b22,
-        ),
-        (
-            a10 * b00 + a11 * b10 + a12 * b20,
-            a10 * b01 + a11 * b11 + a12 * b21,
-            a10 * b02 + a11 * b12 + a12 * b22,
-        ),
-        (
-            a20 * b00 + a21 * b10 + a22 * b20,
-            a20 * b01 + a21 * b11 + a22 * b21,
-            a20 * b02 + a21 * b12 + a22 * b22,
-        ),
-    )
-
-
 def _mv(A: Mat, v: Vec) -> Vec:
     return (
         A[0][0] * v[0] + A[0][1] * v[1] + A[0][2] * v[2],
@@ -111,21 +89,36 @@ def _arc(length: float, ux: float, uy: float) -> tuple[Vec, Mat, list[Vec], Mat]
     return p, R, [dpx, dpy], JrW
 
 
-def _hat(v: Vec) -> Mat:
-    return ((0.0, -v[2], v[1]), (v[2], 0.0, -v[0]), (-v[1], v[0], 0.0))
-
-
 def _arc_columns(dp: list[Vec], R: Mat, v: Vec, JrW: Mat) -> list[Vec]:
-    """∂(p + R v)/∂u = ∂p/∂u − R [v]× J_r ∂w/∂u, as two columns."""
-    M = _mm(R, _mm(_hat(v), JrW))
-    return [(dp[k][0] - M[0][k], dp[k][1] - M[1][k], dp[k][2] - M[2][k]) for k in (0, 1)]
+    """∂(p + R v)/∂u = ∂p/∂u − R [v]× J_r ∂w/∂u, as two columns.
+
+    [v]× J_r is formed column by column as v × (column) (J_r ∂w/∂u has two nonzero
+    columns): the same products and sums as the full 3×3 products with their zero terms
+    dropped, so the result is the same to the last bit, at a third of the operations."""
+    v0, v1, v2 = v
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    out: list[Vec] = []
+    for k in (0, 1):
+        j0, j1, j2 = JrW[0][k], JrW[1][k], JrW[2][k]
+        n0 = v1 * j2 - v2 * j1
+        n1 = v2 * j0 - v0 * j2
+        n2 = v0 * j1 - v1 * j0
+        d = dp[k]
+        out.append(
+            (
+                d[0] - (r00 * n0 + r01 * n1 + r02 * n2),
+                d[1] - (r10 * n0 + r11 * n1 + r12 * n2),
+                d[2] - (r20 * n0 + r21 * n1 + r22 * n2),
+            )
+        )
+    return out
 
 
 def tip_and_jacobian(
     L1: float, Ln: float, L2: float, Lg: float, chi: Array, jacobian: bool = True
 ) -> tuple[Array, Array | None]:
     """Tip position (mm) and, if asked, ∂p/∂χ (3×6) for one configuration."""
-    phi, d, u1x, u1y, u2x, u2y = (float(x) for x in chi)
+    phi, d, u1x, u1y, u2x, u2y = np.asarray(chi, dtype=float).tolist()
     p1, R1, dp1, JrW1 = _arc(L1, u1x, u1y)
     p2, R2, dp2, JrW2 = _arc(L2, u2x, u2y)
     v1: Vec = (p2[0] + Lg * R2[0][2], p2[1] + Lg * R2[1][2], p2[2] + Lg * R2[2][2] + Ln)
@@ -135,11 +128,17 @@ def tip_and_jacobian(
     p = (cf * pre[0] - sf * pre[1], sf * pre[0] + cf * pre[1], pre[2])
     if not jacobian:
         return np.array(p), None
-    Rz: Mat = ((cf, -sf, 0.0), (sf, cf, 0.0), (0.0, 0.0, 1.0))
     c1 = _arc_columns(dp1, R1, v1, JrW1)
     c2 = _arc_columns(dp2, R2, (0.0, 0.0, Lg), JrW2)
-    RzR1 = _mm(Rz, R1)
+    # Rz = rot_z(φ) has four nonzero entries off its unit row: its products are written out
+    # (the zero terms of the full products dropped, the same result).
+    (a00, a01, a02), (a10, a11, a12), row2 = R1
+    RzR1: Mat = (
+        (cf * a00 - sf * a10, cf * a01 - sf * a11, cf * a02 - sf * a12),
+        (sf * a00 + cf * a10, sf * a01 + cf * a11, sf * a02 + cf * a12),
+        row2,
+    )
     cols = [(-p[1], p[0], 0.0), (0.0, 0.0, 1.0)]
-    cols += [_mv(Rz, c) for c in c1]
+    cols += [(cf * c[0] - sf * c[1], sf * c[0] + cf * c[1], c[2]) for c in c1]
     cols += [_mv(RzR1, c) for c in c2]
     return np.array(p), np.array(cols).T
