@@ -253,15 +253,23 @@ class QPController:
         return None
 
     def step(self, inp: ControlInput) -> ControlOutput:
-        p_ref, v_ref = inp.p_d_mm, inp.v_d_mm_s
-        if inp.a_d_mm_s2 is not None and (self.law.lead_s or self.law.lead2_s2):
-            p_ref = p_ref + self.law.lead_s * v_ref + self.law.lead2_s2 * inp.a_d_mm_s2
-            v_ref = v_ref + self.law.lead_s * inp.a_d_mm_s2
-        fb = self.law.gain_1_s * (p_ref - inp.p_fb_mm)
-        n = math.sqrt(float(fb @ fb))
-        if n > self.law.max_correction_mm_s:
-            fb *= self.law.max_correction_mm_s / n
-        xdot_ref = v_ref + fb
+        law = self.law
+        # Plain floats on the 3-vectors (the same operations, in the same order, as on
+        # arrays): numpy's per-call overhead would be most of this arithmetic's cost.
+        p_ref = inp.p_d_mm.tolist()
+        v_ref = inp.v_d_mm_s.tolist()
+        p_fb = inp.p_fb_mm.tolist()
+        if inp.a_d_mm_s2 is not None and (law.lead_s or law.lead2_s2):
+            a_d = inp.a_d_mm_s2.tolist()
+            p_ref = [p_ref[i] + law.lead_s * v_ref[i] + law.lead2_s2 * a_d[i] for i in range(3)]
+            v_ref = [v_ref[i] + law.lead_s * a_d[i] for i in range(3)]
+        k = law.gain_1_s
+        fb = [k * (p_ref[i] - p_fb[i]) for i in range(3)]
+        n = math.sqrt(fb[0] * fb[0] + fb[1] * fb[1] + fb[2] * fb[2])
+        if n > law.max_correction_mm_s:
+            f = law.max_correction_mm_s / n
+            fb = [x * f for x in fb]
+        xdot_ref = np.array([v_ref[i] + fb[i] for i in range(3)])
         J = inp.jacobian_chi
         if J is None:
             J = kinematics.position_jacobian_chi(self.params, inp.chi)

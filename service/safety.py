@@ -205,12 +205,14 @@ class OverrunMonitor:
     fault_count: int
     total: int = 0
     _recent: deque[bool] = field(default_factory=deque)
+    _in_window: int = 0
 
     def record(self, overran: bool) -> bool:
         """Record one cycle; True when overruns are sustained."""
         self._recent.append(overran)
+        self._in_window += overran
         if len(self._recent) > self.window:
-            self._recent.popleft()
+            self._in_window -= self._recent.popleft()
         if overran:
             self.total += 1
-        return sum(self._recent) >= self.fault_count
+        return self._in_window >= self.fault_count
