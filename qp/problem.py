@@ -355,6 +355,20 @@ class _Layout:
             "+".join(names[k] for k, _ in mem) for mem in members[N_DOF:]
         )
         self.m = m
+        # The margin ramp's factor on every entry of ext (1/τ on the position rows' bounds,
+        # 1 elsewhere), for the last τ used: one product per cycle instead of two slices.
+        self._ramp: tuple[float, FloatArray] = (math.nan, np.ones(2 * mh + 2))
+
+    def ramp(self, inv_tau: float) -> FloatArray:
+        """The factor vector for ``inv_tau`` (1/s), cached for the last value asked."""
+        cached = self._ramp
+        if cached[0] != inv_tau:
+            vec = np.ones(2 * self.mh + 2)
+            vec[: self.mp] = inv_tau
+            vec[self.mh : self.mh + self.mp] = inv_tau
+            cached = (inv_tau, _readonly(vec))
+            self._ramp = cached  # one assignment: a concurrent reader sees old or new
+        return cached[1]
 
 
 class Problem(NamedTuple):
@@ -514,7 +528,7 @@ def build(
         return _invalid_problem(limits, f"dt_s is not a number: {dt_s!r}", t0)
     # One sum (of plain floats, cheaper than numpy's for 33 numbers): NaN/inf propagate
     # through it, so one test covers every input.
-    total = sum(Ja.ravel().tolist()) + sum(va.tolist()) + sum(ca.tolist()) + sum(pa.tolist())
+    total = sum(map(sum, Ja.tolist())) + sum(va.tolist()) + sum(ca.tolist()) + sum(pa.tolist())
     if not math.isfinite(total):
         for name, a in (("J", Ja), ("xdot_ref", va), ("chi", ca), ("chi_dot_prev", pa)):
             if not np.isfinite(a).all():
@@ -534,15 +548,14 @@ def build(
     np.negative(q, out=q)
 
     inv_tau = 1.0 / max(limits.margin_time_s, dt)
-    mp, ms, mh = lay.mp, lay.ms, lay.mh
+    ms, mh = lay.ms, lay.mh
     # ext = [lower (mh), upper (mh), -inf, +inf]: every bound in one vector, few operations.
     ext = lay.ext_base - lay.ext_A @ ca
     lo = ext[:mh]
     hi = ext[mh : 2 * mh]
     np.minimum(lo, 0.0, out=lo)
     np.maximum(hi, 0.0, out=hi)
-    lo[:mp] *= inv_tau
-    hi[:mp] *= inv_tau
+    ext *= lay.ramp(inv_tau)  # position rows' lo and hi times 1/τ (the rest times 1)
 
     anchor = lay.zero6
     braking = False

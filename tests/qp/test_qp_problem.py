@@ -192,3 +192,25 @@ def test_make_solver_rejects_unknown_names() -> None:
         make_solver("cplex")
     with pytest.raises(ValueError, match="not available"):
         make_solver("qpsolvers:no_such_backend")
+
+
+def test_margin_ramp_cache_follows_the_cycle_time() -> None:
+    # One StepLimits shared across cycle times (τ = 0 ramps at 1/dt): each build must match
+    # a build on fresh limits, whatever dt the previous build used.
+    shared = R.limits(margin_time_s=0.0)
+    rng = np.random.default_rng(3)
+    J = R.random_jacobian(rng)
+    chi = np.array([0.0, 30.0, 0.1, -0.1, 0.2, 0.05])
+    v = np.array([3.0, -2.0, 1.0])
+    for dt in (0.002, 0.01, 0.002, 0.05):
+        got = build(J, v, chi, np.zeros(6), dt, shared, Weights())
+        want = build(J, v, chi, np.zeros(6), dt, R.limits(margin_time_s=0.0), Weights())
+        np.testing.assert_array_equal(got.l, want.l)
+        np.testing.assert_array_equal(got.u, want.u)
+        np.testing.assert_array_equal(got.hard_lower, want.hard_lower)
+        np.testing.assert_array_equal(got.hard_upper, want.hard_upper)
+    # The position rows' rate bounds scale with 1/dt: halving dt doubles them.
+    a = build(J, v, chi, np.zeros(6), 0.01, shared, Weights())
+    b = build(J, v, chi, np.zeros(6), 0.005, shared, Weights())
+    mp = shared.position.m
+    np.testing.assert_allclose(b.hard_upper[:mp], 2.0 * a.hard_upper[:mp])
