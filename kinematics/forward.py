@@ -21,9 +21,9 @@ from kinematics.arc import (
     arc_rotation,
     left_jacobian,
 )
+from kinematics.compiled import tip_and_jacobian
 from kinematics.coords import check_config, chi_jacobian_of_psi, psi_to_chi
 from kinematics.params import ManipulatorParams
-from kinematics.scalar import tip_and_jacobian
 
 Array = NDArray[np.float64]
 _Z = np.array([0.0, 0.0, 1.0])

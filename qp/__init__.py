@@ -14,6 +14,7 @@ from qp.problem import (
     Weights,
     active_rows,
     build,
+    build_reference,
     violated_rows,
 )
 from qp.solvers import (
@@ -50,6 +51,7 @@ __all__ = [
     "Weights",
     "active_rows",
     "build",
+    "build_reference",
     "make_solver",
     "violated_rows",
 ]

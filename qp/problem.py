@@ -33,6 +33,8 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from qp.compiled import build_kernel, check_kernel
+
 N_DOF = 6
 COORD_NAMES: tuple[str, ...] = ("phi", "d", "u1x", "u1y", "u2x", "u2y")
 
@@ -205,6 +207,10 @@ class Weights:
         object.__setattr__(self, "_rest", _readonly(rest_arr))
         pull = self.centering * self.centering_rate_per_s * c_vec
         object.__setattr__(self, "_pull", _readonly(pull) if pull.any() else None)
+        # The same, as plain vectors for the compiled build (zeros where a term is absent).
+        object.__setattr__(self, "_w_vec", _readonly(np.array(w)))
+        object.__setattr__(self, "_diag_vec", _readonly(diag.copy()))
+        object.__setattr__(self, "_pull_vec", _readonly(pull.copy()))
 
 
 @dataclass(frozen=True, eq=False)
@@ -537,7 +543,113 @@ def build(
     if not (math.isfinite(dt) and dt > 0):
         return _invalid_problem(limits, f"dt_s must be finite and > 0, got {dt!r}", t0)
 
+    return _problem(Ja, va, ca, pa, dt, limits, weights, t0, compiled=True)
+
+
+def build_reference(
+    J: ArrayLike,
+    xdot_ref: ArrayLike,
+    chi: ArrayLike,
+    chi_dot_prev: ArrayLike,
+    dt_s: float,
+    limits: StepLimits,
+    weights: Weights,
+) -> Problem:
+    """:func:`build` with its arithmetic in NumPy (the readable reference the compiled
+    kernel is tested against); for valid input only."""
+    t0 = time.perf_counter_ns()
+    arrays = (
+        np.asarray(J, dtype=np.float64),
+        np.asarray(xdot_ref, dtype=np.float64),
+        np.asarray(chi, dtype=np.float64),
+        np.asarray(chi_dot_prev, dtype=np.float64),
+    )
+    return _problem(*arrays, float(dt_s), limits, weights, t0, compiled=False)
+
+
+def _problem(
+    Ja: FloatArray,
+    va: FloatArray,
+    ca: FloatArray,
+    pa: FloatArray,
+    dt: float,
+    limits: StepLimits,
+    weights: Weights,
+    t0: int,
+    compiled: bool,
+) -> Problem:
     lay = limits.layout
+    inv_tau = 1.0 / max(limits.margin_time_s, dt)
+    if compiled:
+        # Fresh C-ordered copies (J arrives transposed from the kinematics): the kernel always
+        # sees the same argument types, so it never recompiles in the middle of a run.
+        P, q, ext, l_vec, u_vec, anchor, braking = build_kernel(
+            np.array(Ja, order="C"),
+            np.array(va),
+            np.array(ca),
+            np.array(pa),
+            dt,
+            weights._w_vec,  # type: ignore[attr-defined]
+            weights._diag_vec,  # type: ignore[attr-defined]
+            weights._smooth,  # type: ignore[attr-defined]
+            weights._pull_vec,  # type: ignore[attr-defined]
+            weights._rest,  # type: ignore[attr-defined]
+            inv_tau,
+            lay.ext_base,
+            lay.ext_A,
+            lay.mp,
+            lay.ms,
+            lay.mh,
+            lay.has_accel,
+            lay.accel_max,
+            lay.src_A,
+            lay.bound_idx,
+            lay.bound_inv,
+            lay.m,
+        )
+        lo = ext[: lay.mh]
+        hi = ext[lay.mh : 2 * lay.mh]
+    else:
+        P, q, lo, hi, l_vec, u_vec, anchor, braking = _arithmetic_reference(
+            Ja, va, ca, pa, dt, inv_tau, lay, weights
+        )
+    return Problem(
+        P,
+        q,
+        lay.solver_A,
+        l_vec,
+        u_vec,
+        lay.solver_names,
+        lay.hard_A,
+        lo,
+        hi,
+        lay.hard_names,
+        anchor,
+        bool(braking),
+        Ja,
+        va,
+        ca,
+        pa,
+        dt,
+        limits,
+        (time.perf_counter_ns() - t0) * 1e-3,
+    )
+
+
+def _arithmetic_reference(
+    Ja: FloatArray,
+    va: FloatArray,
+    ca: FloatArray,
+    pa: FloatArray,
+    dt: float,
+    inv_tau: float,
+    lay: _Layout,
+    weights: Weights,
+) -> tuple[
+    FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, bool
+]:
+    """The cost and every bound of one cycle in NumPy: P, q, the hard rows' lower and upper
+    rate bounds, the solver rows' l and u, the anchor and the braking flag."""
     WJ = Ja * weights._w_col  # type: ignore[attr-defined]
     P = Ja.T @ WJ + weights._diag  # type: ignore[attr-defined]
     q = WJ.T @ va
@@ -547,7 +659,6 @@ def build(
         q += weights._pull * (weights._rest - ca)  # type: ignore[attr-defined]
     np.negative(q, out=q)
 
-    inv_tau = 1.0 / max(limits.margin_time_s, dt)
     ms, mh = lay.ms, lay.mh
     # ext = [lower (mh), upper (mh), -inf, +inf]: every bound in one vector, few operations.
     ext = lay.ext_base - lay.ext_A @ ca
@@ -577,30 +688,7 @@ def build(
         hi[ms:] = acc_hi
 
     bounds = (ext[lay.bound_idx] * lay.bound_inv).max(axis=1)
-    l_vec = bounds[: lay.m]
-    u_vec = np.negative(bounds[lay.m :])
-
-    return Problem(
-        P=P,
-        q=q,
-        A=lay.solver_A,
-        l=l_vec,
-        u=u_vec,
-        names=lay.solver_names,
-        hard_A=lay.hard_A,
-        hard_lower=lo,
-        hard_upper=hi,
-        hard_names=lay.hard_names,
-        anchor=anchor,
-        braking=braking,
-        J=Ja,
-        xdot_ref=va,
-        chi=ca,
-        chi_dot_prev=pa,
-        dt_s=dt,
-        limits=limits,
-        build_us=(time.perf_counter_ns() - t0) * 1e-3,
-    )
+    return P, q, lo, hi, bounds[: lay.m], np.negative(bounds[lay.m :]), anchor, braking
 
 
 class Check(NamedTuple):
@@ -651,9 +739,16 @@ def check_and_repair(problem: Problem, x_raw: FloatArray) -> Check:
     s ∈ [0, 1] that meets every row exactly: x = anchor + s (x − anchor)."""
     if x_raw.shape != (N_DOF,) or not math.isfinite(sum(x_raw.tolist())):
         return Check(np.zeros(N_DOF), (), (), False, False, "solver returned a non-finite x")
-    x = np.minimum(np.maximum(x_raw, problem.l[:N_DOF]), problem.u[:N_DOF])
-    ax, s_up, worst = _worst_slack(problem, x)
-    wmin = float(worst.min()) if worst.size else 0.0
+    # The clip and the slacks of _worst_slack, compiled (one call instead of seven).
+    x, ax, s_up, worst, wmin = check_kernel(
+        np.array(x_raw, dtype=np.float64),
+        problem.l,
+        problem.u,
+        problem.hard_A,
+        problem.hard_lower,
+        problem.hard_upper,
+    )
+    wmin = 0.0 if wmin == math.inf else float(wmin)
     if wmin >= -problem.min_tol:
         if wmin > problem.limits.active_tolerance:
             return Check(x, (), (), False, True, "")  # the common case: no row active
@@ -680,3 +775,24 @@ def check_and_repair(problem: Problem, x_raw: FloatArray) -> Check:
         f"moved toward the feasible anchor by factor {s:.6g}"
     )
     return Check(xs, _names_active(problem, s_up2, worst2), names, True, True, detail)
+
+
+def _warm_up() -> None:
+    """Compile (or load from the disk cache) the kernels of build and check_and_repair with
+    the argument types of every cycle, so no real-time loop compiles in its first cycle."""
+    rows = Rows(("r",), np.eye(N_DOF)[:1], np.array([-1.0]), np.array([1.0]))
+    for accel in (None, (1.0,) * N_DOF):
+        limits = StepLimits(position=rows, velocity=rows, accel_max=accel)
+        p = build(
+            np.zeros((N_DOF, 3)).T,
+            np.zeros(3),
+            np.zeros(N_DOF),
+            np.zeros(N_DOF),
+            0.01,
+            limits,
+            Weights(),
+        )
+        check_and_repair(p, np.zeros(N_DOF))
+
+
+_warm_up()

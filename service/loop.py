@@ -201,11 +201,35 @@ class ServoLoop:
         self.t_enabled_s = 0.0
         self.last_meas: TrackerSample | None = None
         self.on_record: Callable[[CycleRecord], None] | None = None
+        self._warm_up()
         self._raw_sample: TrackerSample | None = None
         self._base_sample: TrackerSample | None = None
         # Per-cycle constant: the sent motors' speed bound (mm/s) with the check's tolerance.
         self._speed_check = self._motor_speed_max * (1.0 - 1e-9)
         controller.reset(self.chi)
+
+    def _warm_up(self) -> None:
+        """One dry pass of the cycle's numerics (kinematics, controller, governor, violation
+        check) on this loop's own rows and types, with no effect on the robot: the compiled
+        kernels load, or compile, now rather than in the first cycle of a real-time run."""
+        p, J = kinematics.tip_and_position_jacobian_chi(self.params, self.chi)
+        z6, z3 = np.zeros(6), np.zeros(3)
+        inp = ControlInput(
+            0.0,
+            self.loop.period_s,
+            self.chi,
+            z6,
+            p,
+            z3,
+            p,
+            self.position_rows,
+            self.velocity_rows,
+            z3,
+            J,
+        )
+        out = self.controller.step(inp)
+        govern(self.chi, out.chi_dot, self.loop.period_s, self.position_rows, self.velocity_rows)
+        violations(self.chi, self.chi, self.position_rows)
 
     # --- commands (the loop's owner calls these between cycles) ---------------------------
 

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics import LinearRows
+from service.compiled import rows_hold, step_keeps_rows
 
 Array = NDArray[np.float64]
 
@@ -78,19 +79,24 @@ def scale_into_limits(
     if not (math.isfinite(sum(chi.tolist()) + sum(chi_dot.tolist())) and math.isfinite(dt_s)):
         if not (np.isfinite(chi).all() and np.isfinite(chi_dot).all() and math.isfinite(dt_s)):
             return Governed(np.zeros(6), 0.0, "non-finite input")
+    # The common case, compiled: the step keeps every row (stricter than the test below,
+    # which lets a row already outside move back).
+    if step_keeps_rows(
+        position.A,
+        position.lower,
+        position.upper,
+        velocity.A,
+        velocity.lower,
+        velocity.upper,
+        chi,
+        chi_dot,
+        dt_s,
+    ):
+        return Governed(chi_dot, 1.0, None)
     y0 = position.A @ chi
     r = position.A @ chi_dot * dt_s
     v = velocity.A @ chi_dot
     y1 = y0 + r
-    # The common case: the step keeps every row (stricter than the test below: tried first
-    # because it needs no per-row maximum/minimum).
-    if (
-        (y1 <= position.upper).all()
-        and (y1 >= position.lower).all()
-        and (v <= velocity.upper).all()
-        and (v >= velocity.lower).all()
-    ):
-        return Governed(chi_dot, 1.0, None)
     if (
         (y1 <= np.maximum(position.upper, y0)).all()
         and (y1 >= np.minimum(position.lower, y0)).all()
@@ -131,9 +137,10 @@ def violations(
     """Position-limit violations of one commanded step, counted by kind (phi, d, bend,
     stroke). A row already violated at ``chi_prev`` counts only if the step made it worse."""
     out = {"phi": 0, "d": 0, "bend": 0, "stroke": 0}
-    y = position.A @ np.asarray(chi, dtype=float)
-    if (y <= position.upper + tol).all() and (y >= position.lower - tol).all():
+    x = np.asarray(chi, dtype=float)
+    if rows_hold(position.A, position.lower, position.upper, x, tol):
         return out  # the common case: every row holds at chi (no residual above tol)
+    y = position.A @ x
     res = np.maximum(np.maximum(position.lower - y, y - position.upper), 0.0)
     res_prev = position.residual(chi_prev)
     for i in np.flatnonzero((res > tol) & (res > res_prev + tol)):

@@ -1,0 +1,90 @@
+"""The compiled arithmetic of build() and check_and_repair() against the NumPy reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import qp_test_rows as R
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from qp import Weights, build
+from qp.problem import _worst_slack, build_reference, check_and_repair
+
+WEIGHTS = (
+    Weights(),
+    Weights(
+        task_weight=(1.0, 2.0, 0.5),
+        damping=1e-3,
+        smoothing=0.2,
+        centering=0.05,
+        chi_rest=(0.0, 30.0, 0.0, 0.0, 0.0, 0.0),
+        scale=(1.0, 1e-4, 1.0, 1.0, 1.0, 1.0),
+    ),
+)
+
+
+def _close(a: np.ndarray, b: np.ndarray) -> None:
+    # Rounding only (NumPy's BLAS may fuse multiply-adds); infinite bounds must agree exactly.
+    np.testing.assert_array_equal(np.isinf(a), np.isinf(b))
+    fin = np.isfinite(a)
+    np.testing.assert_allclose(a[fin], b[fin], rtol=1e-12, atol=1e-9)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    scale=st.sampled_from([0.5, 1.0, 1.3]),
+    accel=st.booleans(),
+    margin=st.sampled_from([0.0, 0.05]),
+    dt=st.sampled_from([0.002, 0.02]),
+    which=st.sampled_from([0, 1]),
+)
+def test_build_matches_the_numpy_reference(
+    seed: int, scale: float, accel: bool, margin: float, dt: float, which: int
+) -> None:
+    # Inside and outside the limits (scale 1.3), with and without the acceleration box (so
+    # the braking branch is taken too), both cost variants.
+    rng = np.random.default_rng(seed)
+    limits = R.limits(accel=accel, margin_time_s=margin)
+    J = R.random_jacobian(rng)
+    chi = R.random_chi_inside(rng, scale)
+    v = rng.normal(0.0, 20.0, 3)
+    prev = rng.normal(0.0, 0.5, 6)
+    got = build(J, v, chi, prev, dt, limits, WEIGHTS[which])
+    want = build_reference(J, v, chi, prev, dt, limits, WEIGHTS[which])
+    assert got.valid and want.valid
+    for name in ("P", "q", "l", "u", "hard_lower", "hard_upper", "anchor"):
+        _close(getattr(got, name), getattr(want, name))
+    assert got.braking == want.braking
+    assert got.names == want.names and got.hard_names == want.hard_names
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), spread=st.sampled_from([0.1, 5.0, 200.0]))
+def test_check_matches_the_numpy_slacks(seed: int, spread: float) -> None:
+    # The compiled clip and slacks equal the NumPy ones; so do the verdict and the names.
+    rng = np.random.default_rng(seed)
+    limits = R.limits(accel=True)
+    problem = build(
+        R.random_jacobian(rng),
+        rng.normal(0.0, 20.0, 3),
+        R.random_chi_inside(rng, 1.0),
+        rng.normal(0.0, 0.5, 6),
+        0.002,
+        limits,
+        Weights(),
+    )
+    x_raw = rng.normal(0.0, spread, 6)
+    x = np.minimum(np.maximum(x_raw, problem.l[:6]), problem.u[:6])
+    _, _, worst = _worst_slack(problem, x)
+    check = check_and_repair(problem, x_raw)
+    assert check.ok
+    if not check.scaled:
+        np.testing.assert_array_equal(check.chi_dot, x)
+        active = {n for i, n in enumerate(problem.hard_names) if worst[i] <= 1e-7}
+        assert {a.rsplit(":", 1)[0] for a in check.active} == active
+    else:
+        # Repaired: the result meets every hard row within its tolerance.
+        _, _, worst2 = _worst_slack(problem, check.chi_dot)
+        assert (worst2 >= -problem.hard_tol).all()
+        assert check.violated
