@@ -77,8 +77,18 @@ class BacklashCompensator:
     ``offset_mm`` (mm), both (6,) in motor order (zero on the feed and rotation motors)."""
 
     params: BacklashCompensationParams
-    direction: Array = field(default_factory=lambda: np.zeros(6))
-    offset_mm: Array = field(default_factory=lambda: np.zeros(6))
+    # Plain floats (six numbers each): numpy's per-element access would cost more than the
+    # arithmetic of four sliders.
+    _direction: list[float] = field(default_factory=lambda: [0.0] * 6)
+    _offset: list[float] = field(default_factory=lambda: [0.0] * 6)
+
+    @property
+    def direction(self) -> Array:
+        return np.array(self._direction)
+
+    @property
+    def offset_mm(self) -> Array:
+        return np.array(self._offset)
 
     def apply(self, motors: Array, motor_rates: Array, dt_s: float) -> Array:
         """Motor setpoints with the slewing half-play offset added on the bending sliders."""
@@ -87,11 +97,9 @@ class BacklashCompensator:
             return motors
         step = self.params.rate_mm_s * dt_s
         band = self.params.deadband_mm_s
-        # Plain floats: four sliders, where numpy's per-element access and clip would cost
-        # more than the arithmetic.
         rates = motor_rates.tolist()
-        direction = self.direction.tolist()
-        offset = self.offset_mm.tolist()
+        direction = self._direction
+        offset = self._offset
         for k, i in enumerate(BENDING_MOTORS):
             if rates[i] > band:
                 direction[i] = 1.0
@@ -99,6 +107,4 @@ class BacklashCompensator:
                 direction[i] = -1.0
             target = 0.5 * widths[k] * direction[i]
             offset[i] += min(max(target - offset[i], -step), step)
-        self.direction = np.array(direction)
-        self.offset_mm = np.array(offset)
-        return np.asarray(motors, dtype=float) + self.offset_mm
+        return np.asarray(motors, dtype=float) + np.array(offset)

@@ -83,41 +83,41 @@ class TipEstimator:
     _history: deque[tuple[float, Array]] = field(default_factory=deque)
     _rejected_in_row: int = 0
     _synced: bool = False
-    _lag: Array | None = None
-    _pos: Array | None = None
-    _vel: Array | None = None
+    # The expected response's state per axis (mm, mm, mm/s), plain floats: three numbers each.
+    _lag: list[float] | None = None
+    _pos: list[float] | None = None
+    _vel: list[float] | None = None
     _t_prev: float | None = None
 
     def predicted(self, t_s: float, p_model_mm: Array) -> Array:
         """Advance the expected tip response to the model input up to ``t_s``."""
         u = np.asarray(p_model_mm, dtype=float)
+        uu = u.tolist()
         if self._lag is None or self._pos is None or self._vel is None or self._t_prev is None:
-            self._lag, self._pos, self._vel = u.copy(), u.copy(), np.zeros(3)
+            self._lag, self._pos, self._vel = list(uu), list(uu), [0.0, 0.0, 0.0]
             self._t_prev = t_s
             return u.copy()
         dt = max(t_s - self._t_prev, 0.0)
         self._t_prev = t_s
         prm = self.params
         # Plain floats per axis (the same IEEE operations as on arrays, in the same order):
-        # numpy's per-call overhead on 3-vectors is most of this method's cost otherwise.
-        uu = u.tolist()
-        lag = self._lag.tolist()
+        # numpy's per-call overhead on 3-vectors would be most of this method's cost.
+        lag = self._lag
         if prm.actuator_tau_s > 0.0:
             k = 1.0 - math.exp(-dt / prm.actuator_tau_s)
             lag = [lag[i] + k * (uu[i] - lag[i]) for i in range(3)]
-            self._lag = np.array(lag)
         else:
             lag = uu
-            self._lag = u
+        self._lag = lag
         if prm.plant_hz <= 0.0:
-            self._pos = self._lag.copy()
-            return self._pos
+            self._pos = list(lag)
+            return np.array(lag)
         w = 2.0 * math.pi * prm.plant_hz
         # Semi-implicit Euler in sub-steps of at most 1/(20 ω) for accuracy at any rate.
         n = max(1, math.ceil(dt * w * 20.0))
         h = dt / n
-        pos = self._pos.tolist()
-        vel = self._vel.tolist()
+        pos = self._pos
+        vel = self._vel
         ww = w * w
         cz = 2.0 * prm.plant_damping * w
         for _ in range(n):
@@ -125,9 +125,7 @@ class TipEstimator:
                 acc = ww * (lag[i] - pos[i]) - cz * vel[i]
                 vel[i] = vel[i] + h * acc
                 pos[i] = pos[i] + h * vel[i]
-        self._vel = np.array(vel)
-        self._pos = np.array(pos)
-        return self._pos.copy()
+        return np.array(pos)
 
     def record_model(self, t_s: float, p_model_mm: Array) -> None:
         """Remember the (expected response to the) model tip at loop time ``t_s``; call once

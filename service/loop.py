@@ -204,8 +204,9 @@ class ServoLoop:
         self._warm_up()
         self._raw_sample: TrackerSample | None = None
         self._base_sample: TrackerSample | None = None
-        # Per-cycle constant: the sent motors' speed bound (mm/s) with the check's tolerance.
-        self._speed_check = self._motor_speed_max * (1.0 - 1e-9)
+        # Per-cycle constant: the sent motors' largest step per cycle (mm or rad), just inside
+        # the speed bound.
+        self._speed_check = self._motor_speed_max * (1.0 - 1e-9) * loop.period_s
         controller.reset(self.chi)
 
     def _warm_up(self) -> None:
@@ -400,7 +401,7 @@ class ServoLoop:
         # Speed is judged on what is sent (compensation included), against the full limits;
         # first the common case, clearly inside (one comparison), then the exact count.
         step_abs = np.abs(motors - self.motors_sent)
-        if (step_abs <= self._speed_check * dt).all():
+        if (step_abs <= self._speed_check).all():
             v["speed"] = 0
         else:
             excess = step_abs / dt - self._motor_speed_max

@@ -59,6 +59,14 @@ class LinePath:
         u = (self.end_mm - self.start_mm) / self.length_mm
         u.setflags(write=False)
         object.__setattr__(self, "_direction", u)
+        object.__setattr__(self, "_floats", (self.start_mm.tolist(), u.tolist()))
+
+    @property
+    def start_and_direction(self) -> tuple[list[float], list[float]]:
+        """(start mm, unit direction) as plain floats, for sampling one point per cycle
+        without array arithmetic (start + s u element by element is the same arithmetic)."""
+        floats: tuple[list[float], list[float]] = object.__getattribute__(self, "_floats")
+        return floats
 
     @property
     def length_mm(self) -> float:

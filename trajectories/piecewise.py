@@ -154,8 +154,12 @@ class PiecewiseTrajectory:
         if isinstance(seg, MotionSegment) and isinstance(seg.path, LinePath):
             # The loop's one sample per cycle: a straight edge needs no array machinery.
             s, sd, sdd = seg.profile.evaluate_scalar(t - self._t_start_list[i])
-            d = seg.path.direction
-            return seg.path.start_mm + s * d, sd * d, sdd * d
+            p0, d = seg.path.start_and_direction
+            return (
+                np.array([p0[0] + s * d[0], p0[1] + s * d[1], p0[2] + s * d[2]]),
+                np.array([sd * d[0], sd * d[1], sd * d[2]]),
+                np.array([sdd * d[0], sdd * d[1], sdd * d[2]]),
+            )
         p, v, a, _ = self.sample_array(t)
         return p, v, a
 
