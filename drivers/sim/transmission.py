@@ -58,10 +58,12 @@ class Transmission:
         self._yb = m0[2:6]
         n = int(friction_elements)
         self._fh = [0.5 * float(friction_band_mm) * (i + 1) / n for i in range(n)]
-        self._yf = [list(m0[2:6]) for _ in range(n)]
+        # Per slider, the positions of its n friction play elements.
+        self._yf = [[m0[2 + j]] * n for j in range(4)]
         self._inv_n = 1.0 / n
         self._decay_dt = -1.0
         self._decay = 0.0
+        self._dv: list[float] = []
         self._out = list(m0)
 
     @property
@@ -74,7 +76,7 @@ class Transmission:
         return np.array(self._sp)
 
     def set_setpoint(self, s: ArrayLike) -> None:
-        self._sp = [float(x) for x in np.asarray(s, dtype=float)]
+        self._sp = np.asarray(s, dtype=float).tolist()
 
     def step(self, dt_s: float) -> None:
         """Advance the motors and the transmission by ``dt_s`` seconds."""
@@ -83,33 +85,37 @@ class Transmission:
         if dt_s != self._decay_dt:
             self._decay_dt = dt_s
             self._decay = -math.expm1(-dt_s / self.tau_s) / dt_s
+            self._dv = [a * dt_s for a in self._amax]
         decay = self._decay
-        m, v, sp, vmax, amax = self._m, self._v, self._sp, self._vmax, self._amax
+        m, v, sp, vmax, dvmax = self._m, self._v, self._sp, self._vmax, self._dv
         for j in range(6):
             vj = (sp[j] - m[j]) * decay
             lim = vmax[j]
             vj = lim if vj > lim else (-lim if vj < -lim else vj)
-            dv = amax[j] * dt_s
+            dv = dvmax[j]
             lo, hi = v[j] - dv, v[j] + dv
             vj = hi if vj > hi else (lo if vj < lo else vj)
             v[j] = vj
             m[j] += vj * dt_s
         out = self._out
         out[0], out[1] = m[0], m[1]
-        yb, hp, fh, yf = self._yb, self._half_play, self._fh, self._yf
+        yb, hp, fh, yf, inv_n = self._yb, self._half_play, self._fh, self._yf, self._inv_n
         for j in range(4):
             x = m[j + 2]
+            b = hp[j]
+            lo, hi = x - b, x + b
             y = yb[j]
-            y = x - hp[j] if y < x - hp[j] else (x + hp[j] if y > x + hp[j] else y)
+            y = lo if y < lo else (hi if y > hi else y)
             yb[j] = y
+            e = yf[j]
             acc = 0.0
             for i, h in enumerate(fh):
-                e = yf[i]
-                z = e[j]
-                z = y - h if z < y - h else (y + h if z > y + h else z)
-                e[j] = z
+                z = e[i]
+                lo, hi = y - h, y + h
+                z = lo if z < lo else (hi if z > hi else z)
+                e[i] = z
                 acc += z
-            out[j + 2] = acc * self._inv_n
+            out[j + 2] = acc * inv_n
 
     def output(self) -> Array:
         """Motor-coordinate positions after the transmission (what drives the robot)."""
