@@ -77,13 +77,15 @@ class SimTracker:
         self.outlier_rate = params.outlier_rate
         self.occluded = False
         self.frame = 0
+        self._next_acquisition_s = params.phase_s
         self._pending: deque[tuple[float, TrackerSample]] = deque()
         self._latest: TrackerSample | None = None
         self._last_visible = -math.inf
         self.closed = False
 
     def next_acquisition_s(self) -> float:
-        return self.params.phase_s + self.frame / self.params.rate_hz
+        """When frame number ``self.frame`` is acquired, s (phase + frame / rate)."""
+        return self._next_acquisition_s
 
     def bias_mm(self, p_base_mm: Array) -> Array:
         """The smooth spatial bias at a base-frame position, mm."""
@@ -119,6 +121,7 @@ class SimTracker:
         self._last_visible = visible
         self._pending.append((visible, sample))
         self.frame += 1
+        self._next_acquisition_s = p.phase_s + self.frame / p.rate_hz
 
     def deliver(self, now_s: float) -> None:
         """Move every frame visible at ``now_s`` to the latest slot."""
