@@ -183,33 +183,45 @@ def _rot_z(phi: float) -> Array:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def base_pose(geo: TrueGeometry, phi_rad: float, d_mm: float) -> tuple[Array, Array]:
+    """World ← chain-base pose (R, t): the true stem axis (``geo.base_R``, ``geo.base_t``)
+    turned by the stem rotation φ about its axis and fed by d along it,
+    R = R_base R_z(φ), t = t_base + d R_base e_z (mm)."""
+    R = geo.base_R @ _rot_z(phi_rad)
+    t = geo.base_t + geo.base_R[:, 2] * d_mm
+    return R, t
+
+
 class _SecondOrder:
     """Exact one-step transition of x'' = -ω² x - 2ζω x' (x = w - w*), cached per (ω, dt)."""
 
     def __init__(self, zeta: float) -> None:
         self.zeta = zeta
-        self._key: tuple[float, float] = (-1.0, -1.0)
+        self._omega = -1.0
+        self._dt = -1.0
         self._phi = np.eye(2)
 
     def matrix(self, omega: float, dt: float) -> Array:
-        key = (omega, dt)
-        if key != self._key:
-            self._key = key
-            z = self.zeta
-            if z < 1.0:
-                wd = omega * math.sqrt(1.0 - z * z)
-                e = math.exp(-z * omega * dt)
-                c, s = math.cos(wd * dt), math.sin(wd * dt)
-                self._phi = np.array(
-                    [
-                        [e * (c + z * omega / wd * s), e * s / wd],
-                        [-e * omega * omega / wd * s, e * (c - z * omega / wd * s)],
-                    ]
-                )
-            else:
-                A = np.array([[0.0, 1.0], [-omega * omega, -2.0 * z * omega]])
-                self._phi = expm(A * dt)
+        if omega != self._omega or dt != self._dt:
+            self._omega, self._dt = omega, dt
+            self._phi = self.compute(omega, dt)
         return self._phi
+
+    def compute(self, omega: float, dt: float) -> Array:
+        """The transition matrix (2×2) for ω (rad/s) over dt (s), without the cache."""
+        z = self.zeta
+        if z < 1.0:
+            wd = omega * math.sqrt(1.0 - z * z)
+            e = math.exp(-z * omega * dt)
+            c, s = math.cos(wd * dt), math.sin(wd * dt)
+            return np.array(
+                [
+                    [e * (c + z * omega / wd * s), e * s / wd],
+                    [-e * omega * omega / wd * s, e * (c - z * omega / wd * s)],
+                ]
+            )
+        A = np.array([[0.0, 1.0], [-omega * omega, -2.0 * z * omega]])
+        return np.asarray(expm(A * dt), dtype=float)
 
 
 class Plant:
@@ -253,6 +265,14 @@ class Plant:
         self._pose: tuple[Array, Array] | None = None
         self.load_g = params.tip_load_g
         self._dyn = _SecondOrder(params.damping_ratio)
+        # Plain floats for the per-cycle tip transform (3-vectors: numpy calls cost more
+        # than the arithmetic).
+        self._base_R_rows = [[float(x) for x in row] for row in geometry.base_R]
+        self._base_t_list = [float(x) for x in geometry.base_t]
+        lim = params.tip_linearisation_rad
+        # The cheap test |dw|₂² ≤ 0.999 lim² implies |dw|_∞ < lim; a tiny lim (whose square
+        # underflows) always takes the exact test.
+        self._lin_dot_bound = 0.999 * lim * lim if lim > 1e-100 else -1.0
         self._equilibrate()
 
     # --- loads -----------------------------------------------------------------------
@@ -379,7 +399,7 @@ class Plant:
                 out[0] - self.phi_star,
             ]
         )
-        return self.w_star + self.S @ d
+        return self.w_star + self.S.dot(d)
 
     def equilibrium_exact(self) -> Array:
         """The converged equilibrium (n, 2) at the current outputs (for tests/metrics)."""
@@ -404,24 +424,27 @@ class Plant:
         self.t_s += dt_s
         self._pose = None
         out = tr.output_list()
-        if self.params.exact:
+        params = self.params
+        if params.exact:
             self._equilibrate()
             w_eq = self.w_star
-        elif self.t_s - self._t_corrector >= self.params.corrector_period_s - 1e-12:
+        elif self.t_s - self._t_corrector >= params.corrector_period_s - 1e-12:
             self._correct(np.array(out))
             w_eq = self.w_star
         else:
             w_eq = self.predict(out)
-        if math.isinf(self.omega):
+        omega = self.omega
+        if math.isinf(omega):
             self.w_eq = w_eq
             self.w_dyn = w_eq
             return
         # Z = [w - w*; ẇ] relative to the new target, advanced exactly over dt.
         Z = self._Z
         Z[0] += self.w_eq - w_eq
-        self._Z = self._dyn.matrix(self.omega, dt_s) @ Z
+        Z = self._dyn.matrix(omega, dt_s).dot(Z)
+        self._Z = Z
         self.w_eq = w_eq
-        self.w_dyn = w_eq + self._Z[0]
+        self.w_dyn = w_eq + Z[0]
 
     @property
     def v_dyn(self) -> Array:
@@ -434,32 +457,67 @@ class Plant:
         """World ← chain-base pose (R, t) for the current rotation and feed (cached)."""
         if self._pose is None:
             out = self.transmission.output_list()
-            R = self.geo.base_R @ _rot_z(out[0])
-            t = self.geo.base_t + self.geo.base_R[:, 2] * out[1]
-            self._pose = (R, t)
+            self._pose = base_pose(self.geo, out[0], out[1])
         return self._pose
 
-    def _tip_chain(self, w: Array) -> Array:
+    def tip_terms(self, w: Array) -> tuple[Array, Array, Array | None]:
+        """The tip linearisation valid at shape ``w`` (2n,): (p₀, J, dw) with the tip at
+        p₀ + J dw in the chain frame (mm; J in mm/rad), or dw = None when p₀ is exact.
+
+        Re-linearises (one exact forward pass at ``w``) in exact mode or when
+        max|w - w_lin| > ``tip_linearisation_rad``, as every tip evaluation does. The
+        arrays returned are never modified later (a re-linearisation rebinds them), so
+        they can be kept to evaluate the tip afterwards."""
         dw = w - self._lin_w
-        if self.params.exact or float(np.abs(dw).max()) > self.params.tip_linearisation_rad:
+        if self.params.exact:
+            relinearise = True
+        elif float(dw.dot(dw)) <= self._lin_dot_bound:
+            # |dw|_∞ ≤ |dw|₂: the dot product settles the common case at a third of the cost.
+            relinearise = False
+        else:
+            relinearise = float(np.abs(dw).max()) > self.params.tip_linearisation_rad
+        if relinearise:
             F = np.zeros((3, self.n, 2, 3))
             F[:, -1, 1, :] = np.eye(3)
             fw = self.chain.forward(w.reshape(1, self.n, 2))
             self._lin_w = w.copy()
             self._lin_p = fw.P[0, -1].copy()
             self._lin_J = self.chain.load_gradient(fw, F).reshape(3, -1)
-            return self._lin_p.copy()
-        return self._lin_p + self._lin_J @ dw
+            return self._lin_p, self._lin_J, None
+        return self._lin_p, self._lin_J, dw
+
+    def _tip_chain(self, w: Array) -> Array:
+        p0, J, dw = self.tip_terms(w)
+        return p0.copy() if dw is None else p0 + J.dot(dw)
+
+    def world_point(self, phi_rad: float, d_mm: float, p_chain_mm: Array) -> Array:
+        """A chain-frame point (3,) in the nominal base frame for stem rotation φ and feed d:
+        R_base (R_z(φ) p + d e_z) + t_base (mm), in floats (the pose of :func:`base_pose`
+        up to rounding)."""
+        x, y, z = p_chain_mm.tolist()
+        c, s = math.cos(phi_rad), math.sin(phi_rad)
+        q0 = c * x - s * y
+        q1 = s * x + c * y
+        q2 = z + d_mm
+        r0, r1, r2 = self._base_R_rows
+        t0, t1, t2 = self._base_t_list
+        return np.array(
+            [
+                r0[0] * q0 + r0[1] * q1 + r0[2] * q2 + t0,
+                r1[0] * q0 + r1[1] * q1 + r1[2] * q2 + t1,
+                r2[0] * q0 + r2[1] * q1 + r2[2] * q2 + t2,
+            ]
+        )
 
     def tip_mm(self) -> Array:
         """True tip (tracked sphere) in the nominal base frame, mm."""
-        R, t = self._base_pose()
-        return R @ self._tip_chain(self.w_dyn) + t
+        out = self.transmission.output_list()
+        return self.world_point(out[0], out[1], self._tip_chain(self.w_dyn))
 
     def tip_static_mm(self) -> Array:
         """Tip at the current static equilibrium (no dynamics), base frame, mm."""
-        R, t = self._base_pose()
-        return R @ self._tip_chain(self.w_eq) + t
+        out = self.transmission.output_list()
+        return self.world_point(out[0], out[1], self._tip_chain(self.w_eq))
 
     def tip_exact_mm(self) -> Array:
         """Tip from the exact forward kinematics of the current shape (no linearisation)."""

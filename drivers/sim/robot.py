@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from drivers.interfaces import N_MOTORS, LinkError, MotorState, TrackerSample
 from drivers.sim.params import PlantParams, TrackerParams
-from drivers.sim.plant import Plant, TrueGeometry, realise_geometry
+from drivers.sim.plant import Plant, TrueGeometry, base_pose, realise_geometry
 from drivers.sim.tracker import SimTracker
 from kinematics import ManipulatorParams
 
@@ -40,8 +40,8 @@ Array = NDArray[np.float64]
 class Truth:
     """The true state at ``t_s`` (base frame = the nominal manipulator base frame, mm).
 
-    ``tip_mm`` the tracked sphere (cheap: computed at once). The rest is a snapshot,
-    evaluated on first access: ``tip_static_mm`` where the tip would be at static
+    A snapshot evaluated on first access (later steps of the plant do not change it):
+    ``tip_mm`` the tracked sphere; ``tip_static_mm`` where the tip would be at static
     equilibrium (the difference is the ringing); ``motors_encoder`` what the encoders read;
     ``motors_actual`` after the transmission (sliders after backlash and friction);
     ``bending_rad`` [u1x, u1y, u2x, u2y], the sum of each segment's sub-arc bending
@@ -49,31 +49,31 @@ class Truth:
     the true centreline from the segment-1 base to the tip; ``tip_load_g``.
     """
 
-    __slots__ = (
-        "_R",
-        "__dict__",
-        "_m",
-        "_out",
-        "_plant",
-        "_t",
-        "_w",
-        "_weq",
-        "t_s",
-        "tip_load_g",
-        "tip_mm",
-    )
+    __slots__ = ("__dict__", "_m", "_out", "_plant", "_tip", "_w", "_weq", "t_s", "tip_load_g")
 
     def __init__(self, plant: Plant, t_s: float) -> None:
         self._plant = plant
         self.t_s = t_s
-        self.tip_mm = plant.tip_mm()
         self.tip_load_g = plant.load_g
-        self._R, self._t = plant._base_pose()
         # The plant rebinds (never mutates) these arrays each step: references suffice.
         self._w = plant.w_dyn
         self._weq = plant.w_eq
+        # Taken now, as evaluating the tip at once did: a re-linearisation that it triggers
+        # happens at this time whether or not tip_mm is read, so the plant's later tips
+        # (and the tracker's) do not depend on what the caller looks at.
+        self._tip = plant.tip_terms(plant.w_dyn)
         self._m = list(plant.transmission._m)
         self._out = list(plant.transmission.output_list())
+
+    @cached_property
+    def tip_mm(self) -> Array:
+        p0, J, dw = self._tip
+        p = p0 if dw is None else p0 + J.dot(dw)
+        return self._plant.world_point(self._out[0], self._out[1], p)
+
+    @cached_property
+    def _pose(self) -> tuple[Array, Array]:
+        return base_pose(self._plant.geo, self._out[0], self._out[1])
 
     @cached_property
     def motors_encoder(self) -> Array:
@@ -95,12 +95,14 @@ class Truth:
 
     @cached_property
     def tip_static_mm(self) -> Array:
+        R, t = self._pose
         p = self._plant.chain.stations(self._weq.reshape(-1, 2))[-1]
-        return self._R @ p + self._t
+        return R @ p + t
 
     @cached_property
     def backbone_mm(self) -> Array:
-        return self._plant.chain.centreline(self.shape_rad) @ self._R.T + self._t
+        R, t = self._pose
+        return self._plant.chain.centreline(self.shape_rad) @ R.T + t
 
 
 def _as_motor_vector(values: ArrayLike, name: str) -> Array:
@@ -125,7 +127,8 @@ class SimLink:
             raise LinkError("simulated link is closed")
         arr = _as_motor_vector(positions, "positions")
         with self._robot.lock:
-            if not math.isfinite(float(arr.sum())):
+            # np.add.reduce is arr.sum() without the Python-level wrapper.
+            if not math.isfinite(float(np.add.reduce(arr))):
                 self._fault = f"non-finite setpoint {arr.tolist()!r} at t = {t_s!r} s"
                 return
             self._robot.plant.transmission.set_setpoint(arr)

@@ -1,0 +1,193 @@
+"""The simulator's per-cycle shortcuts give what the plain computations give."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+import kinematics
+from drivers.sim import PlantParams, SimulatedRobot, TrackerParams
+from drivers.sim.plant import _SecondOrder, base_pose
+from drivers.sim.transmission import Transmission
+
+NOMINAL = kinematics.ManipulatorParams()
+CHI = np.array([0.2, 50.0, 0.4, -0.3, 0.2, 0.3])
+
+
+def _drive(robot: SimulatedRobot, i: int, n: int) -> None:
+    """Cycle i of n of a loaded motion with a reversal of the bending sliders."""
+    m0 = kinematics.motors_from_chi(NOMINAL, kinematics.rest_configuration(NOMINAL))
+    m1 = kinematics.motors_from_chi(NOMINAL, CHI)
+    s = math.sin(math.pi * i / n)
+    robot.link.send_setpoints(m0 + (m1 - m0) * s, robot.clock.now_s())
+    if i == n // 3:
+        robot.set_tip_load_g(0.0)
+    robot.clock.sleep_until((i + 1) * 0.002)
+
+
+def _plain_transition(zeta: float, omega: float, dt: float) -> np.ndarray:
+    A = np.array([[0.0, 1.0], [-omega * omega, -2.0 * zeta * omega]])
+    return np.asarray(expm(A * dt))
+
+
+@pytest.mark.parametrize("zeta", [0.15, 0.7, 1.0, 1.5])
+def test_cached_transition_matrix_equals_the_fresh_one(zeta: float) -> None:
+    dyn = _SecondOrder(zeta)
+    cases = [(30.0, 0.002), (30.0, 0.002), (30.0, 0.0013), (31.5, 0.0013), (30.0, 0.002)]
+    for omega, dt in [*cases, (5.0, 0.01), (200.0, 0.002), (5.0, 0.01)]:
+        got = dyn.matrix(omega, dt)
+        assert np.array_equal(got, dyn.compute(omega, dt))
+        assert np.allclose(got, _plain_transition(zeta, omega, dt), rtol=1e-9, atol=1e-12)
+
+
+def test_lazy_truth_keeps_the_state_at_its_time() -> None:
+    """A truth read after further steps equals one read at once on a twin robot."""
+    lazy = SimulatedRobot(NOMINAL, PlantParams(tip_load_g=100.0), seed=2)
+    eager = SimulatedRobot(NOMINAL, PlantParams(tip_load_g=100.0), seed=2)
+    n = 300
+    kept = []
+    for i in range(n):
+        _drive(lazy, i, n)
+        _drive(eager, i, n)
+        if i % 50 == 7:
+            e = eager.truth()
+            now = (e.tip_mm, e.tip_static_mm, e.motors_actual, e.motors_encoder, e.backbone_mm)
+            kept.append((lazy.truth(), now))
+    assert len(kept) == 6
+    for tr, (tip, tip_static, actual, encoder, backbone) in kept:
+        assert np.array_equal(tr.tip_mm, tip)
+        assert np.array_equal(tr.tip_static_mm, tip_static)
+        assert np.array_equal(tr.motors_actual, actual)
+        assert np.array_equal(tr.motors_encoder, encoder)
+        assert np.array_equal(tr.backbone_mm, backbone)
+    assert not np.array_equal(kept[0][0].tip_mm, kept[-1][0].tip_mm)
+
+
+def test_reading_the_truth_tip_or_not_gives_the_same_run() -> None:
+    """The tip re-linearisation a truth triggers happens when truth() is called, so the
+    tracker's frames do not depend on whether the caller reads truth.tip_mm."""
+    reader = SimulatedRobot(NOMINAL, PlantParams(tip_load_g=100.0), seed=1)
+    skipper = SimulatedRobot(NOMINAL, PlantParams(tip_load_g=100.0), seed=1)
+    n = 400
+    relinearised = 0
+    frames_r: list[np.ndarray] = []
+    frames_s: list[np.ndarray] = []
+    for i in range(n):
+        _drive(reader, i, n)
+        _drive(skipper, i, n)
+        reader.truth().tip_mm  # noqa: B018 (read for its side effect on the plant)
+        tr = skipper.truth()
+        relinearised += tr._tip[2] is None
+        for robot, frames in ((reader, frames_r), (skipper, frames_s)):
+            s = robot.tracker.latest()
+            if s is not None and s.position_mm is not None:
+                frames.append(np.r_[s.frame, s.timestamp_s, s.position_mm])
+    assert relinearised > 0
+    assert len(frames_r) > 100
+    assert np.array_equal(np.array(frames_r), np.array(frames_s))
+    assert np.array_equal(reader.truth().tip_mm, skipper.truth().tip_mm)
+
+
+def test_tip_linearisation_test_agrees_with_the_max_norm() -> None:
+    robot = SimulatedRobot(NOMINAL, PlantParams(tip_load_g=50.0))
+    pl = robot.plant
+    lim = pl.params.tip_linearisation_rad
+    base = (pl._lin_w, pl._lin_p, pl._lin_J)
+    rng = np.random.default_rng(5)
+    nn = base[0].shape[0]
+    for scale in (0.1, 0.5, 0.9, 0.9995, 1.0, 1.0005, 1.5, 3.0):
+        for spread in ("one", "all"):
+            if spread == "one":
+                dw = np.zeros(nn)
+                dw[rng.integers(nn)] = scale * lim * rng.choice([-1.0, 1.0])
+            else:
+                # Every entry near the limit: the 2-norm is 4x the max norm.
+                dw = scale * lim * rng.choice([-1.0, 1.0], nn) * rng.uniform(0.98, 1.0, nn)
+                dw[0] = scale * lim
+            pl._lin_w, pl._lin_p, pl._lin_J = base
+            w = base[0] + dw
+            dw = w - base[0]
+            p0, J, got = pl.tip_terms(w)
+            relinearised = got is None
+            assert relinearised == (float(np.abs(dw).max()) > lim), (scale, spread)
+            if relinearised:
+                exact = pl.chain.stations(w.reshape(pl.n, 2))[-1]
+                assert np.allclose(p0, exact, atol=1e-12)
+            else:
+                assert got is not None and np.array_equal(got, dw)
+                assert p0 is base[1] and J is base[2]
+
+
+def test_world_point_matches_the_base_pose() -> None:
+    robot = SimulatedRobot(NOMINAL, seed=4)
+    pl = robot.plant
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        phi, d = rng.uniform(-3.0, 3.0), rng.uniform(0.0, 150.0)
+        p = rng.uniform(-50.0, 150.0, 3)
+        R, t = base_pose(pl.geo, phi, d)
+        assert np.allclose(pl.world_point(phi, d, p), R @ p + t, rtol=0.0, atol=1e-12)
+
+
+def _reference_transmission(
+    steps: list[tuple[np.ndarray, float]], backlash: np.ndarray, band: float, n_el: int
+) -> np.ndarray:
+    """The operator of drivers/sim/transmission.py written out plainly."""
+    m = np.zeros(6)
+    v = np.zeros(6)
+    vmax, amax, tau = np.full(6, 20.0), np.full(6, 300.0), 0.01
+    yb = np.zeros(4)
+    yf = np.zeros((n_el, 4))
+    h = 0.5 * band * np.arange(1, n_el + 1) / n_el
+    out = []
+    for sp, dt in steps:
+        vs = (sp - m) * (-math.expm1(-dt / tau) / dt)
+        vs = np.clip(np.clip(vs, -vmax, vmax), v - amax * dt, v + amax * dt)
+        v = vs
+        m = m + vs * dt
+        yb = np.clip(yb, m[2:] - backlash / 2, m[2:] + backlash / 2)
+        for i in range(n_el):
+            yf[i] = np.clip(yf[i], yb - h[i], yb + h[i])
+        out.append(np.r_[m[:2], yf.mean(axis=0)])
+    return np.array(out)
+
+
+def test_transmission_matches_the_plain_operator_with_varying_steps() -> None:
+    backlash = np.array([0.2, 0.25, 0.3, 0.22])
+    tr = Transmission(
+        initial=np.zeros(6),
+        speed_max=np.full(6, 20.0),
+        accel_max=np.full(6, 300.0),
+        tau_s=0.01,
+        backlash_mm=backlash,
+        friction_band_mm=0.15,
+        friction_elements=4,
+    )
+    rng = np.random.default_rng(3)
+    steps = []
+    got = []
+    for k in range(600):
+        # Reversals every 50 steps; the step length changes (the cached dt-terms must).
+        sp = np.full(6, 1.0 if (k // 50) % 2 == 0 else -0.5) * rng.uniform(0.5, 1.0, 6)
+        dt = (0.002, 0.0013, 0.002, 0.0005)[k % 4] if k > 300 else 0.002
+        steps.append((sp, dt))
+        tr.set_setpoint(sp)
+        tr.step(dt)
+        got.append(tr.output())
+    ref = _reference_transmission(steps, backlash, 0.15, 4)
+    assert np.allclose(np.array(got), ref, rtol=0.0, atol=1e-12)
+    assert np.ptp(ref[:, 2]) > 0.5
+
+
+def test_tracker_acquisition_times_follow_the_phase_and_rate() -> None:
+    tp = TrackerParams(rate_hz=70.0, phase_s=0.0031)
+    robot = SimulatedRobot(NOMINAL, tracker=tp)
+    for k in range(1, 40):
+        robot.clock.sleep_until(k * 0.0017)
+        tm = robot.tracker_model
+        assert tm.next_acquisition_s() == tp.phase_s + tm.frame / tp.rate_hz
+        assert tm.next_acquisition_s() > robot.t_s
+    assert robot.tracker_model.frame == math.floor((39 * 0.0017 - 0.0031) * 70.0) + 1
