@@ -193,19 +193,29 @@ def base_pose(geo: TrueGeometry, phi_rad: float, d_mm: float) -> tuple[Array, Ar
 
 
 class _SecondOrder:
-    """Exact one-step transition of x'' = -ω² x - 2ζω x' (x = w - w*), cached per (ω, dt)."""
+    """Exact one-step transition of x'' = -ω² x - 2ζω x' (x = w - w*), cached per (ω, dt).
+
+    Several step lengths recur (the full step and the pieces of a step split at a tracker
+    acquisition), so a few are kept; the cache is emptied when ω changes (rarely: at a
+    Hessian refresh or a load change)."""
+
+    _MAX_CACHED = 32
 
     def __init__(self, zeta: float) -> None:
         self.zeta = zeta
         self._omega = -1.0
-        self._dt = -1.0
-        self._phi = np.eye(2)
+        self._by_dt: dict[float, Array] = {}
 
     def matrix(self, omega: float, dt: float) -> Array:
-        if omega != self._omega or dt != self._dt:
-            self._omega, self._dt = omega, dt
-            self._phi = self.compute(omega, dt)
-        return self._phi
+        if omega != self._omega:
+            self._omega = omega
+            self._by_dt.clear()
+        phi = self._by_dt.get(dt)
+        if phi is None:
+            if len(self._by_dt) >= self._MAX_CACHED:
+                self._by_dt.clear()
+            phi = self._by_dt[dt] = self.compute(omega, dt)
+        return phi
 
     def compute(self, omega: float, dt: float) -> Array:
         """The transition matrix (2×2) for ω (rad/s) over dt (s), without the cache."""
@@ -264,6 +274,8 @@ class Plant:
         self.t_s = 0.0
         self._pose: tuple[Array, Array] | None = None
         self.load_g = params.tip_load_g
+        # (load g, masses kg (n, 2, 1)) of the last _forces call: they change with the load only.
+        self._masses_kg: tuple[float, Array] = (math.nan, np.zeros((0, 2, 1)))
         self._dyn = _SecondOrder(params.damping_ratio)
         # Plain floats for the per-cycle tip transform (3-vectors: numpy calls cost more
         # than the arithmetic).
@@ -293,10 +305,12 @@ class Plant:
         """Gravity forces (n,2,3) in N in the chain (stem) frame, and their φ-derivative."""
         g = self.params.gravity_m_s2 if g_m_s2 is None else g_m_s2
         gs = _rot_z(-phi) @ self._g_dir_stem0
-        m_kg = self._mass_layout_g(self.load_g) * 1e-3
-        F = m_kg[..., None] * (g * gs)
+        if self._masses_kg[0] != self.load_g:
+            self._masses_kg = (self.load_g, (self._mass_layout_g(self.load_g) * 1e-3)[..., None])
+        m_kg = self._masses_kg[1]
+        F = m_kg * (g * gs)
         dgs = np.array([gs[1], -gs[0], 0.0])
-        dF = m_kg[..., None] * (g * dgs)
+        dF = m_kg * (g * dgs)
         return F, dF
 
     # --- statics ---------------------------------------------------------------------
