@@ -43,6 +43,7 @@ All lengths are mm, forces N, moments N·mm, stiffnesses N/mm (axial) and N·mm�
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,12 +82,39 @@ def arc_functions(s: Array) -> tuple[Array, Array, Array, Array, Array]:
     return a, b, c, da, db
 
 
+def _arc_functions_scalar(s: float) -> tuple[float, float, float, float, float]:
+    """:func:`arc_functions` for one s in floats: the same operations in the same order,
+    so the same results to the bit."""
+    if s < _SMALL_S:
+        return (
+            1.0 - s / 6.0 + s * s / 120.0,
+            0.5 - s / 24.0 + s * s / 720.0,
+            1.0 / 6.0 - s / 120.0 + s * s / 5040.0,
+            -1.0 / 6.0 + s / 60.0 - s * s / 1680.0,
+            -1.0 / 24.0 + s / 360.0 - s * s / 13440.0,
+        )
+    t = math.sqrt(s)
+    st, ct, sh = math.sin(t), math.cos(t), math.sin(0.5 * t)
+    omc = 2.0 * sh * sh
+    return (
+        st / t,
+        omc / s,
+        (t - st) / (t * s),
+        (t * ct - st) / (2.0 * t * s),
+        (t * st - 2.0 * omc) / (2.0 * s * s),
+    )
+
+
+# u × v componentwise: (u × v)_i = u_{i+1} v_{i+2} - u_{i+2} v_{i+1} (indices mod 3).
+_NEXT1 = np.array([1, 2, 0])
+_NEXT2 = np.array([2, 0, 1])
+
+
 def _cross(u: Array, v: Array) -> Array:
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
-    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
-    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-    return out
+    """u × v over the last axis (broadcast over the leading ones)."""
+    u1, u2 = u.take(_NEXT1, axis=-1), u.take(_NEXT2, axis=-1)
+    v1, v2 = v.take(_NEXT1, axis=-1), v.take(_NEXT2, axis=-1)
+    return u1 * v2 - u2 * v1
 
 
 def _matvec_t(R: Array, v: Array) -> Array:
@@ -180,6 +208,26 @@ class ElasticChain:
         """Forward pass for bending vectors ``w`` of shape (B, n, 2), in the chain's base
         frame (origin at the first sub-arc's base, z along its tangent)."""
         B, n = w.shape[0], self.n
+        if B == 1:
+            R, Jr, p, dp = self._local_one(w)
+        else:
+            R, Jr, p, dp = self._local_batch(w)
+        R0 = np.empty((B, n, 3, 3))
+        R1 = np.empty((B, n, 3, 3))
+        R0[:, 0] = np.eye(3)
+        for k in range(n):
+            np.matmul(R0[:, k], R[:, k], out=R1[:, k])
+            if k + 1 < n:
+                R0[:, k + 1] = R1[:, k]
+        rp = _matvec(R0, p)
+        step = rp + self._gap[:, None] * R1[..., :, 2]
+        P = np.cumsum(step, axis=1)
+        E = P - step + rp
+        return Forward(R0=R0, R1=R1, E=E, P=P, dp=dp, Jr=Jr)
+
+    def _local_batch(self, w: Array) -> tuple[Array, Array, Array, Array]:
+        """Per-arc rotation R, right Jacobian J_r, end point p and ∂p/∂w (B, n, ...)."""
+        B, n = w.shape[0], self.n
         wx, wy = w[..., 0], w[..., 1]
         s = wx * wx + wy * wy
         a, b, c, da, db = arc_functions(s)
@@ -219,18 +267,50 @@ class ElasticChain:
         dp[..., 0, 1] = l2db * wx * wy
         dp[..., 1, 1] = -lb - l2db * wy * wy
         dp[..., 2, 1] = 2.0 * ell * da * wy
-        R0 = np.empty((B, n, 3, 3))
-        R1 = np.empty((B, n, 3, 3))
-        R0[:, 0] = np.eye(3)
-        for k in range(n):
-            np.matmul(R0[:, k], R[:, k], out=R1[:, k])
-            if k + 1 < n:
-                R0[:, k + 1] = R1[:, k]
-        rp = _matvec(R0, p)
-        step = rp + self._gap[:, None] * R1[..., :, 2]
-        P = np.cumsum(step, axis=1)
-        E = P - step + rp
-        return Forward(R0=R0, R1=R1, E=E, P=P, dp=dp, Jr=Jr)
+        return R, Jr, p, dp
+
+    def _local_one(self, w: Array) -> tuple[Array, Array, Array, Array]:
+        """:meth:`_local_batch` for B = 1 in floats (numpy calls on length-n arrays cost
+        more than the arithmetic): the same elementwise operations in the same order, so
+        the same results to the bit."""
+        n = self.n
+        Rf: list[float] = []
+        Jf: list[float] = []
+        pf: list[float] = []
+        dpf: list[float] = []
+        for (wx, wy), ell in zip(w.reshape(n, 2).tolist(), self._ell.tolist(), strict=True):
+            s = wx * wx + wy * wy
+            a, b, c, da, db = _arc_functions_scalar(s)
+            ax, ay, bxy, cxy = a * wx, a * wy, b * wx * wy, c * wx * wy
+            Rf += (1.0 - b * wx * wx, bxy, ax, bxy, 1.0 - b * wy * wy, -ay, -ax, ay, 1.0 - b * s)
+            Jf += (
+                1.0 - c * wx * wx,
+                cxy,
+                -b * wx,
+                cxy,
+                1.0 - c * wy * wy,
+                b * wy,
+                b * wx,
+                -b * wy,
+                1.0 - c * s,
+            )
+            lb = ell * b
+            pf += (lb * wx, -lb * wy, ell * a)
+            l2db = 2.0 * ell * db
+            dpf += (
+                lb + l2db * wx * wx,
+                l2db * wx * wy,
+                -l2db * wx * wy,
+                -lb - l2db * wy * wy,
+                2.0 * ell * da * wx,
+                2.0 * ell * da * wy,
+            )
+        return (
+            np.array(Rf).reshape(1, n, 3, 3),
+            np.array(Jf).reshape(1, n, 3, 3),
+            np.array(pf).reshape(1, n, 3),
+            np.array(dpf).reshape(1, n, 3, 2),
+        )
 
     def load_gradient(self, fw: Forward, F: Array) -> Array:
         """∂(Σ_j F_j·X_j)/∂w, shape (B, n, 2), for point forces ``F`` (B, n, 2, 3) in N:

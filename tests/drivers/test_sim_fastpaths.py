@@ -191,3 +191,33 @@ def test_tracker_acquisition_times_follow_the_phase_and_rate() -> None:
         assert tm.next_acquisition_s() == tp.phase_s + tm.frame / tp.rate_hz
         assert tm.next_acquisition_s() > robot.t_s
     assert robot.tracker_model.frame == math.floor((39 * 0.0017 - 0.0031) * 70.0) + 1
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-5, 1e-3, 0.1, 0.5, 2.0])
+def test_single_shape_forward_equals_the_batched_one_to_the_bit(scale: float) -> None:
+    """B = 1 takes the float path for the per-arc terms (including the series branch of
+    the arc functions below θ = 1e-3); it must give the batched results exactly."""
+    chain = SimulatedRobot(NOMINAL, seed=0).plant.chain
+    rng = np.random.default_rng(int(scale * 1e6) + 1)
+    ws = rng.normal(size=(8, chain.n, 2)) * scale
+    ws[1, ::2] = 0.0
+    batch = chain.forward(ws)
+    for b in range(ws.shape[0]):
+        one = chain.forward(ws[b : b + 1])
+        for name in ("R0", "R1", "E", "P", "dp", "Jr"):
+            assert np.array_equal(getattr(one, name)[0], getattr(batch, name)[b]), name
+        for mine, theirs in zip(
+            chain._local_one(ws[b : b + 1]), chain._local_batch(ws), strict=True
+        ):
+            assert np.array_equal(mine[0], theirs[b])
+
+
+def test_cross_product_matches_the_definition() -> None:
+    from drivers.sim.mechanics import _cross
+
+    rng = np.random.default_rng(2)
+    u, v = rng.normal(size=(1, 8, 3)), rng.normal(size=(5, 8, 3))
+    got = _cross(u, v)
+    assert got.shape == (5, 8, 3)
+    assert np.allclose(got, np.cross(u, v), rtol=0.0, atol=1e-15)
+    assert np.allclose(_cross(v, u), -got, rtol=0.0, atol=1e-15)
