@@ -88,13 +88,20 @@ class Transmission:
             self._dv = [a * dt_s for a in self._amax]
         decay = self._decay
         m, v, sp, vmax, dvmax = self._m, self._v, self._sp, self._vmax, self._dv
+        # Branches rather than conditional expressions: a bound is formed only when needed.
         for j in range(6):
             vj = (sp[j] - m[j]) * decay
             lim = vmax[j]
-            vj = lim if vj > lim else (-lim if vj < -lim else vj)
+            if vj > lim:
+                vj = lim
+            elif vj < -lim:
+                vj = -lim
             dv = dvmax[j]
-            lo, hi = v[j] - dv, v[j] + dv
-            vj = hi if vj > hi else (lo if vj < lo else vj)
+            vp = v[j]
+            if vj > vp + dv:
+                vj = vp + dv
+            elif vj < vp - dv:
+                vj = vp - dv
             v[j] = vj
             m[j] += vj * dt_s
         out = self._out
@@ -103,18 +110,22 @@ class Transmission:
         for j in range(4):
             x = m[j + 2]
             b = hp[j]
-            lo, hi = x - b, x + b
             y = yb[j]
-            y = lo if y < lo else (hi if y > hi else y)
-            yb[j] = y
+            if y < x - b:
+                yb[j] = y = x - b
+            elif y > x + b:
+                yb[j] = y = x + b
             e = yf[j]
             acc = 0.0
-            for i, h in enumerate(fh):
+            i = 0
+            for h in fh:
                 z = e[i]
-                lo, hi = y - h, y + h
-                z = lo if z < lo else (hi if z > hi else z)
-                e[i] = z
+                if z < y - h:
+                    e[i] = z = y - h
+                elif z > y + h:
+                    e[i] = z = y + h
                 acc += z
+                i += 1
             out[j + 2] = acc * inv_n
 
     def output(self) -> Array:
