@@ -60,6 +60,10 @@ class SimTracker:
             params.registration_tol_mm * reg_rng.uniform(-1.0, 1.0, 3),
         )
         self.marker_from_base_true = self.marker_from_base_nominal @ err
+        # Contiguous copies for the per-frame transform (same products as the 4×4 slices).
+        self._R_true = np.ascontiguousarray(self.marker_from_base_true[:3, :3])
+        self._t_true = self.marker_from_base_true[:3, 3].copy()
+        self._noise_sigma_mm = params.noise_rms_mm / math.sqrt(3.0)
         bias_rng = np.random.default_rng(s_bias)
         k_dir = bias_rng.normal(size=(_N_BIAS, 3))
         k_dir /= np.linalg.norm(k_dir, axis=1, keepdims=True)
@@ -89,12 +93,14 @@ class SimTracker:
 
     def bias_mm(self, p_base_mm: Array) -> Array:
         """The smooth spatial bias at a base-frame position, mm."""
-        ph = self._bias_k @ p_base_mm + self._bias_phase
-        return np.cos(ph) @ self._bias_amp
+        ph = self._bias_k.dot(p_base_mm) + self._bias_phase
+        return np.cos(ph).dot(self._bias_amp)
 
     def _is_occluded(self, t_s: float) -> bool:
         if self.occluded:
             return True
+        if not self.params.occlusion_windows_s:
+            return False
         return any(a <= t_s < b for a, b in self.params.occlusion_windows_s)
 
     def acquire(self, t_s: float, tip_base_mm: Array) -> None:
@@ -106,9 +112,8 @@ class SimTracker:
         if missing:
             sample = TrackerSample(frame=self.frame, timestamp_s=t_s, position_mm=None, valid=False)
         else:
-            T = self.marker_from_base_true
-            pos = T[:3, :3] @ tip_base_mm + T[:3, 3] + self.bias_mm(tip_base_mm)
-            pos = pos + self._noise_rng.normal(scale=p.noise_rms_mm / math.sqrt(3.0), size=3)
+            pos = self._R_true.dot(tip_base_mm) + self._t_true + self.bias_mm(tip_base_mm)
+            pos = pos + self._noise_rng.normal(scale=self._noise_sigma_mm, size=3)
             if ev[1] < self.outlier_rate:
                 d = self._event_rng.normal(size=3)
                 d /= np.linalg.norm(d)
