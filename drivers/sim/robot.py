@@ -112,6 +112,14 @@ def _as_motor_vector(values: ArrayLike, name: str) -> Array:
     return arr
 
 
+def _all_within_1e300(values: list[float]) -> bool:
+    """Whether every value lies strictly within ±1e300 (False for NaN or ±inf)."""
+    for v in values:
+        if not -1e300 < v < 1e300:
+            return False
+    return True
+
+
 class SimLink:
     """ActuatorLink of the simulator. A non-finite setpoint latches a fault (as a motor
     board would) and is not applied; after :meth:`close` every call raises LinkError."""
@@ -126,12 +134,14 @@ class SimLink:
         if self._closed:
             raise LinkError("simulated link is closed")
         arr = _as_motor_vector(positions, "positions")
+        vals = arr.tolist()
         with self._robot.lock:
-            # np.add.reduce is arr.sum() without the Python-level wrapper.
-            if not math.isfinite(float(np.add.reduce(arr))):
-                self._fault = f"non-finite setpoint {arr.tolist()!r} at t = {t_s!r} s"
+            # A setpoint whose sum is not finite latches the fault. Six values each within
+            # ±1e300 always have a finite sum, which settles the common case without numpy.
+            if not _all_within_1e300(vals) and not math.isfinite(float(arr.sum())):
+                self._fault = f"non-finite setpoint {vals!r} at t = {t_s!r} s"
                 return
-            self._robot.plant.transmission.set_setpoint(arr)
+            self._robot.plant.transmission.set_setpoint_list(vals)
             self._seq += 1
 
     def read_state(self) -> MotorState:
@@ -139,7 +149,7 @@ class SimLink:
             raise LinkError("simulated link is closed")
         with self._robot.lock:
             return MotorState(
-                positions=self._robot.plant.transmission.m.copy(),
+                positions=self._robot.plant.transmission.m,
                 timestamp_s=self._robot.t_s,
                 fault=self._fault,
                 last_command_seq=self._seq,

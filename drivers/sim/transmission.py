@@ -68,7 +68,7 @@ class Transmission:
 
     @property
     def m(self) -> Array:
-        """Motor (encoder) positions (6,)."""
+        """Motor (encoder) positions (6,), a new array."""
         return np.array(self._m)
 
     @property
@@ -77,6 +77,10 @@ class Transmission:
 
     def set_setpoint(self, s: ArrayLike) -> None:
         self._sp = np.asarray(s, dtype=float).tolist()
+
+    def set_setpoint_list(self, s: list[float]) -> None:
+        """:meth:`set_setpoint` from six Python floats (not checked: the caller has)."""
+        self._sp = list(s)
 
     def step(self, dt_s: float) -> None:
         """Advance the motors and the transmission by ``dt_s`` seconds."""

@@ -221,3 +221,25 @@ def test_cross_product_matches_the_definition() -> None:
     assert got.shape == (5, 8, 3)
     assert np.allclose(got, np.cross(u, v), rtol=0.0, atol=1e-15)
     assert np.allclose(_cross(v, u), -got, rtol=0.0, atol=1e-15)
+
+
+@pytest.mark.parametrize(
+    ("values", "faults"),
+    [
+        ([0.0, 50.0, 0.1, -0.2, 0.3, 0.0], False),
+        ([1e301, -1e301, 1e301, -1e301, 0.0, 0.0], False),  # large, finite sum
+        ([1e308, 1e308, 0.0, 0.0, 0.0, 0.0], True),  # the sum overflows
+        ([0.0, math.nan, 0.0, 0.0, 0.0, 0.0], True),
+        ([0.0, 0.0, 0.0, -math.inf, 0.0, 0.0], True),
+    ],
+)
+def test_setpoint_fault_rule_is_the_sum_test(values: list[float], faults: bool) -> None:
+    robot = SimulatedRobot(NOMINAL)
+    with np.errstate(over="ignore"):
+        assert faults == (not math.isfinite(float(np.sum(values))))
+        robot.link.send_setpoints(np.array(values), 0.0)
+    state = robot.link.read_state()
+    assert (state.fault is not None) == faults
+    assert state.last_command_seq == (-1 if faults else 0)
+    if not faults:
+        assert robot.plant.transmission.setpoint.tolist() == values
