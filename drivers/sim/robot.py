@@ -250,15 +250,20 @@ class SimulatedRobot:
         with self.lock:
             dt_max = self.plant_params.max_step_s
             tm = self.tracker_model
-            while self.t_s < t_s - 1e-12:
-                t_next = min(t_s, self.t_s + dt_max, tm.next_acquisition_s())
-                if t_next - self.t_s < 1e-9:
-                    t_next = min(t_s, self.t_s + dt_max)
-                self.plant.step(t_next - self.t_s)
-                self.t_s = t_next
-                self.plant.t_s = t_next
-                self._acquire_due()
-            self.t_s = max(self.t_s, t_s)
+            plant = self.plant
+            now = self.t_s
+            while now < t_s - 1e-12:
+                t_acq = tm.next_acquisition_s()
+                t_next = min(t_s, now + dt_max, t_acq)
+                if t_next - now < 1e-9:
+                    t_next = min(t_s, now + dt_max)
+                plant.step(t_next - now)
+                self.t_s = plant.t_s = now = t_next
+                if t_acq <= now + 1e-12:
+                    self._acquire_due()
+                else:  # what _acquire_due does when no frame is due
+                    tm.deliver(now)
+            self.t_s = max(now, t_s)
 
     # --- truth and faults ------------------------------------------------------------
 
