@@ -53,6 +53,8 @@ Array = NDArray[np.float64]
 
 # Below this s = θ² the closed forms divide by ~0: three series terms are exact there.
 _SMALL_S = 1e-6
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
 
 
 def arc_functions(s: Array) -> tuple[Array, Array, Array, Array, Array]:
@@ -212,16 +214,29 @@ class ElasticChain:
             R, Jr, p, dp = self._local_one(w)
         else:
             R, Jr, p, dp = self._local_batch(w)
-        R0 = np.empty((B, n, 3, 3))
-        R1 = np.empty((B, n, 3, 3))
-        R0[:, 0] = np.eye(3)
-        for k in range(n):
-            np.matmul(R0[:, k], R[:, k], out=R1[:, k])
-            if k + 1 < n:
-                R0[:, k + 1] = R1[:, k]
+        if B == 1:
+            # The same 3×3 products as the batched loop below, without its strided views.
+            ends = []
+            cur = _EYE3
+            for Rk in R[0]:
+                cur = cur.dot(Rk)
+                ends.append(cur)
+            R1 = np.array(ends)[None]
+            R0 = np.empty((1, n, 3, 3))
+            R0[0, 0] = _EYE3
+            R0[0, 1:] = R1[0, :-1]
+        else:
+            R0 = np.empty((B, n, 3, 3))
+            R1 = np.empty((B, n, 3, 3))
+            R0[:, 0] = np.eye(3)
+            for k in range(n):
+                np.matmul(R0[:, k], R[:, k], out=R1[:, k])
+                if k + 1 < n:
+                    R0[:, k + 1] = R1[:, k]
         rp = _matvec(R0, p)
         step = rp + self._gap[:, None] * R1[..., :, 2]
-        P = np.cumsum(step, axis=1)
+        # np.add.accumulate is np.cumsum without its Python-level wrapper.
+        P = np.add.accumulate(step, axis=1)
         E = P - step + rp
         return Forward(R0=R0, R1=R1, E=E, P=P, dp=dp, Jr=Jr)
 
@@ -317,8 +332,8 @@ class ElasticChain:
         ``F[:, k, 0]`` acts at the end E_k of sub-arc k, ``F[:, k, 1]`` at station P_k."""
         FE, FP = F[..., 0, :], F[..., 1, :]
         Ftot = FE + FP
-        Fsum = np.cumsum(Ftot[:, ::-1], axis=1)[:, ::-1]
-        Q = np.cumsum((_cross(fw.P, FP) + _cross(fw.E, FE))[:, ::-1], axis=1)[:, ::-1]
+        Fsum = np.add.accumulate(Ftot[:, ::-1], axis=1)[:, ::-1]
+        Q = np.add.accumulate((_cross(fw.P, FP) + _cross(fw.E, FE))[:, ::-1], axis=1)[:, ::-1]
         tau = Q - _cross(fw.E, Fsum)
         f_loc = _matvec_t(fw.R0, Fsum)
         t_jr = _matvec_t(fw.Jr, _matvec_t(fw.R1, tau))

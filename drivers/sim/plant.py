@@ -226,10 +226,12 @@ class _SecondOrder:
             c, s = math.cos(wd * dt), math.sin(wd * dt)
             return np.array(
                 [
-                    [e * (c + z * omega / wd * s), e * s / wd],
-                    [-e * omega * omega / wd * s, e * (c - z * omega / wd * s)],
+                    e * (c + z * omega / wd * s),
+                    e * s / wd,
+                    -e * omega * omega / wd * s,
+                    e * (c - z * omega / wd * s),
                 ]
-            )
+            ).reshape(2, 2)
         A = np.array([[0.0, 1.0], [-omega * omega, -2.0 * z * omega]])
         return np.asarray(expm(A * dt), dtype=float)
 
@@ -277,6 +279,10 @@ class Plant:
         # (load g, masses kg (n, 2, 1)) of the last _forces call: they change with the load only.
         self._masses_kg: tuple[float, Array] = (math.nan, np.zeros((0, 2, 1)))
         self._dyn = _SecondOrder(params.damping_ratio)
+        # The anchor's load batch: gravity and its φ-derivative (filled in each time), then
+        # unit forces along x, y, z at the tip station (the tip Jacobian).
+        self._anchor_loads = np.zeros((5, self.n, 2, 3))
+        self._anchor_loads[2:, -1, 1, :] = np.eye(3)
         # Plain floats for the per-cycle tip transform (3-vectors: numpy calls cost more
         # than the arithmetic).
         self._base_R_rows = [[float(x) for x in row] for row in geometry.base_R]
@@ -347,9 +353,8 @@ class Plant:
         reuse one forward pass). Returns the energy gradient at ``w_eval``."""
         phi = float(out[0])
         F, dF = self._forces(phi)
-        Fb = np.zeros((5, self.n, 2, 3))
+        Fb = self._anchor_loads.copy()
         Fb[0], Fb[1] = F, dF
-        Fb[2:, -1, 1, :] = np.eye(3)
         we = w if w_eval is None else w_eval
         fw = self.chain.forward(we.reshape(1, self.n, 2))
         lg = self.chain.load_gradient(fw, Fb).reshape(5, -1)
