@@ -30,7 +30,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from drivers.interfaces import N_MOTORS, LinkError, MotorState, TrackerSample
 from drivers.sim.params import PlantParams, TrackerParams
-from drivers.sim.plant import Plant, TrueGeometry, realise_geometry
+from drivers.sim.plant import Plant, TrueGeometry, base_pose, realise_geometry
 from drivers.sim.tracker import SimTracker
 from kinematics import ManipulatorParams
 
@@ -40,8 +40,8 @@ Array = NDArray[np.float64]
 class Truth:
     """The true state at ``t_s`` (base frame = the nominal manipulator base frame, mm).
 
-    ``tip_mm`` the tracked sphere (cheap: computed at once). The rest is a snapshot,
-    evaluated on first access: ``tip_static_mm`` where the tip would be at static
+    A snapshot evaluated on first access (later steps of the plant do not change it):
+    ``tip_mm`` the tracked sphere; ``tip_static_mm`` where the tip would be at static
     equilibrium (the difference is the ringing); ``motors_encoder`` what the encoders read;
     ``motors_actual`` after the transmission (sliders after backlash and friction);
     ``bending_rad`` [u1x, u1y, u2x, u2y], the sum of each segment's sub-arc bending
@@ -49,31 +49,31 @@ class Truth:
     the true centreline from the segment-1 base to the tip; ``tip_load_g``.
     """
 
-    __slots__ = (
-        "_R",
-        "__dict__",
-        "_m",
-        "_out",
-        "_plant",
-        "_t",
-        "_w",
-        "_weq",
-        "t_s",
-        "tip_load_g",
-        "tip_mm",
-    )
+    __slots__ = ("__dict__", "_m", "_out", "_plant", "_tip", "_w", "_weq", "t_s", "tip_load_g")
 
     def __init__(self, plant: Plant, t_s: float) -> None:
         self._plant = plant
         self.t_s = t_s
-        self.tip_mm = plant.tip_mm()
         self.tip_load_g = plant.load_g
-        self._R, self._t = plant._base_pose()
         # The plant rebinds (never mutates) these arrays each step: references suffice.
         self._w = plant.w_dyn
         self._weq = plant.w_eq
+        # Taken now, as evaluating the tip at once did: a re-linearisation that it triggers
+        # happens at this time whether or not tip_mm is read, so the plant's later tips
+        # (and the tracker's) do not depend on what the caller looks at.
+        self._tip = plant.tip_terms(plant.w_dyn)
         self._m = list(plant.transmission._m)
         self._out = list(plant.transmission.output_list())
+
+    @cached_property
+    def tip_mm(self) -> Array:
+        p0, J, dw = self._tip
+        p = p0 if dw is None else p0 + J.dot(dw)
+        return self._plant.world_point(self._out[0], self._out[1], p)
+
+    @cached_property
+    def _pose(self) -> tuple[Array, Array]:
+        return base_pose(self._plant.geo, self._out[0], self._out[1])
 
     @cached_property
     def motors_encoder(self) -> Array:
@@ -95,12 +95,14 @@ class Truth:
 
     @cached_property
     def tip_static_mm(self) -> Array:
+        R, t = self._pose
         p = self._plant.chain.stations(self._weq.reshape(-1, 2))[-1]
-        return self._R @ p + self._t
+        return R @ p + t
 
     @cached_property
     def backbone_mm(self) -> Array:
-        return self._plant.chain.centreline(self.shape_rad) @ self._R.T + self._t
+        R, t = self._pose
+        return self._plant.chain.centreline(self.shape_rad) @ R.T + t
 
 
 def _as_motor_vector(values: ArrayLike, name: str) -> Array:
@@ -108,6 +110,14 @@ def _as_motor_vector(values: ArrayLike, name: str) -> Array:
     if arr.shape != (N_MOTORS,):
         raise ValueError(f"{name} must have shape ({N_MOTORS},), got {arr.shape}")
     return arr
+
+
+def _all_within_1e300(values: list[float]) -> bool:
+    """Whether every value lies strictly within ±1e300 (False for NaN or ±inf)."""
+    for v in values:
+        if not -1e300 < v < 1e300:
+            return False
+    return True
 
 
 class SimLink:
@@ -124,11 +134,14 @@ class SimLink:
         if self._closed:
             raise LinkError("simulated link is closed")
         arr = _as_motor_vector(positions, "positions")
+        vals = arr.tolist()
         with self._robot.lock:
-            if not math.isfinite(float(arr.sum())):
-                self._fault = f"non-finite setpoint {arr.tolist()!r} at t = {t_s!r} s"
+            # A setpoint whose sum is not finite latches the fault. Six values each within
+            # ±1e300 always have a finite sum, which settles the common case without numpy.
+            if not _all_within_1e300(vals) and not math.isfinite(float(arr.sum())):
+                self._fault = f"non-finite setpoint {vals!r} at t = {t_s!r} s"
                 return
-            self._robot.plant.transmission.set_setpoint(arr)
+            self._robot.plant.transmission.set_setpoint_list(vals)
             self._seq += 1
 
     def read_state(self) -> MotorState:
@@ -136,7 +149,7 @@ class SimLink:
             raise LinkError("simulated link is closed")
         with self._robot.lock:
             return MotorState(
-                positions=self._robot.plant.transmission.m.copy(),
+                positions=self._robot.plant.transmission.m,
                 timestamp_s=self._robot.t_s,
                 fault=self._fault,
                 last_command_seq=self._seq,
@@ -237,15 +250,20 @@ class SimulatedRobot:
         with self.lock:
             dt_max = self.plant_params.max_step_s
             tm = self.tracker_model
-            while self.t_s < t_s - 1e-12:
-                t_next = min(t_s, self.t_s + dt_max, tm.next_acquisition_s())
-                if t_next - self.t_s < 1e-9:
-                    t_next = min(t_s, self.t_s + dt_max)
-                self.plant.step(t_next - self.t_s)
-                self.t_s = t_next
-                self.plant.t_s = t_next
-                self._acquire_due()
-            self.t_s = max(self.t_s, t_s)
+            plant = self.plant
+            now = self.t_s
+            while now < t_s - 1e-12:
+                t_acq = tm.next_acquisition_s()
+                t_next = min(t_s, now + dt_max, t_acq)
+                if t_next - now < 1e-9:
+                    t_next = min(t_s, now + dt_max)
+                plant.step(t_next - now)
+                self.t_s = plant.t_s = now = t_next
+                if t_acq <= now + 1e-12:
+                    self._acquire_due()
+                else:  # what _acquire_due does when no frame is due
+                    tm.deliver(now)
+            self.t_s = max(now, t_s)
 
     # --- truth and faults ------------------------------------------------------------
 
