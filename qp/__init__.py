@@ -14,7 +14,6 @@ from qp.problem import (
     Weights,
     active_rows,
     build,
-    build_reference,
     violated_rows,
 )
 from qp.solvers import (
@@ -51,7 +50,6 @@ __all__ = [
     "Weights",
     "active_rows",
     "build",
-    "build_reference",
     "make_solver",
     "violated_rows",
 ]

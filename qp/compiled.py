@@ -1,7 +1,7 @@
-"""The per-cycle arithmetic of :func:`qp.build` and :func:`qp.check_and_repair`, compiled.
+"""The per-cycle arithmetic of :func:`qp.build` and :func:`qp.problem.check_and_repair`, compiled.
 
-The same formulas as the NumPy reference in :mod:`qp.problem` (``build_reference``,
-``check_reference``), written as loops and compiled with numba (no fast-math). The
+The same formulas as the NumPy reference in :mod:`qp.problem` (``build(..., reference=True)``
+and ``_worst_slack``), written as loops and compiled with numba (no fast-math). The
 results agree with the reference to rounding (~1e-15 relative: NumPy's BLAS products may
 fuse multiply-adds), which the tests check. Why: the reference spends ~60 µs of a 2 ms
 cycle in ~25 NumPy calls on 6-vectors and a 60-row matrix, almost all of it call overhead.

@@ -500,6 +500,8 @@ def build(
     dt_s: float,
     limits: StepLimits,
     weights: Weights,
+    *,
+    reference: bool = False,
 ) -> Problem:
     """Build one cycle's QP (the maths: module docstring and docs/qp.md).
 
@@ -517,6 +519,9 @@ def build(
 
     Never raises for per-cycle input: a malformed or non-finite input gives a Problem with
     a non-empty ``reason`` (every solver turns it into INVALID and zero velocity).
+
+    The arithmetic runs compiled (``qp.compiled.build_kernel``); ``reference=True`` runs it
+    in NumPy instead, the readable version the kernel is tested against.
     """
     t0 = time.perf_counter_ns()
     Ja = _as_input(J, (3, N_DOF), "J")
@@ -543,28 +548,7 @@ def build(
     if not (math.isfinite(dt) and dt > 0):
         return _invalid_problem(limits, f"dt_s must be finite and > 0, got {dt!r}", t0)
 
-    return _problem(Ja, va, ca, pa, dt, limits, weights, t0, compiled=True)
-
-
-def build_reference(
-    J: ArrayLike,
-    xdot_ref: ArrayLike,
-    chi: ArrayLike,
-    chi_dot_prev: ArrayLike,
-    dt_s: float,
-    limits: StepLimits,
-    weights: Weights,
-) -> Problem:
-    """:func:`build` with its arithmetic in NumPy (the readable reference the compiled
-    kernel is tested against); for valid input only."""
-    t0 = time.perf_counter_ns()
-    arrays = (
-        np.asarray(J, dtype=np.float64),
-        np.asarray(xdot_ref, dtype=np.float64),
-        np.asarray(chi, dtype=np.float64),
-        np.asarray(chi_dot_prev, dtype=np.float64),
-    )
-    return _problem(*arrays, float(dt_s), limits, weights, t0, compiled=False)
+    return _problem(Ja, va, ca, pa, dt, limits, weights, t0, compiled=not reference)
 
 
 def _problem(

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from qp import Weights, build
-from qp.problem import _worst_slack, build_reference, check_and_repair
+from qp.problem import _worst_slack, check_and_repair
 
 WEIGHTS = (
     Weights(),
@@ -51,7 +51,7 @@ def test_build_matches_the_numpy_reference(
     v = rng.normal(0.0, 20.0, 3)
     prev = rng.normal(0.0, 0.5, 6)
     got = build(J, v, chi, prev, dt, limits, WEIGHTS[which])
-    want = build_reference(J, v, chi, prev, dt, limits, WEIGHTS[which])
+    want = build(J, v, chi, prev, dt, limits, WEIGHTS[which], reference=True)
     assert got.valid and want.valid
     for name in ("P", "q", "l", "u", "hard_lower", "hard_upper", "anchor"):
         _close(getattr(got, name), getattr(want, name))
