@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 from numpy.typing import NDArray
 
 from kinematics.arc import SERIES_THETA
@@ -32,6 +32,13 @@ _COEFFS[0], _COEFFS[1], _COEFFS[2] = _CA, _CB, _CC
 _COEFFS[3, 1:], _COEFFS[4, 1:] = _CDA, _CDB
 _COEFFS.setflags(write=False)
 _START = (0, 0, 0, 1, 1)
+
+# Argument types of the compiled entry points, given explicitly: they compile once, at
+# import (or load from the disk cache), and accept read-only or writable, C- or F-ordered
+# float64 arrays alike, so nothing compiles again in the middle of a run.
+_F8 = types.float64
+_V = types.Array(types.float64, 1, "A", readonly=True)
+_M = types.Array(types.float64, 2, "A", readonly=True)
 
 
 @njit(cache=True)
@@ -109,7 +116,7 @@ def _columns(arc: Array, v0: float, v1: float, v2: float, cols: Array) -> None:
             cols[k, i] = arc[12 + 3 * k + i] - (r0 * n0 + r1 * n1 + r2 * n2)
 
 
-@njit(cache=True)
+@njit((_F8, _F8, _F8, _F8, _V, types.boolean, _M), cache=True)
 def tip_and_jacobian_kernel(
     L1: float, Ln: float, L2: float, Lg: float, chi: Array, jacobian: bool, coeffs: Array
 ) -> tuple[Array, Array]:
@@ -170,15 +177,8 @@ def tip_and_jacobian(
 ) -> tuple[Array, Array | None]:
     """Tip position (mm) and, if asked, ∂p/∂χ (3×6) for one configuration (6,) (the
     compiled :func:`kinematics.scalar.tip_and_jacobian`)."""
-    # A fresh C-ordered copy: the kernel always sees one argument type (no recompilation
-    # for a read-only or strided input in the middle of a run).
-    c = np.array(chi, dtype=np.float64)
+    c = np.asarray(chi, dtype=np.float64)
     p, J = tip_and_jacobian_kernel(
         float(L1), float(Ln), float(L2), float(Lg), c, bool(jacobian), _COEFFS
     )
     return p, (J if jacobian else None)
-
-
-# Compile (or load from the disk cache) at import, never in the first cycle of a real-time
-# loop: a first compilation takes about a second.
-tip_and_jacobian(1.0, 1.0, 1.0, 1.0, np.zeros(6))

@@ -12,14 +12,31 @@ Cached on disk (``cache=True``): the first process after an install compiles (~2
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 from numpy.typing import NDArray
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
+# Argument types of the compiled entry points, given explicitly: they compile once, at
+# import (or load from the disk cache), and accept read-only or writable, C- or F-ordered
+# float64 arrays alike, so nothing compiles again in the middle of a run.
+_F8 = types.float64
+_V = types.Array(types.float64, 1, "A", readonly=True)
+_M = types.Array(types.float64, 2, "A", readonly=True)
+_I8 = types.int64
+_IDX = types.Array(types.intp, 2, "A", readonly=True)
 
-@njit(cache=True)
+
+_BUILD_ARGS = (
+    *(_M, _V, _V, _V, _F8),  # J, xdot_ref, chi, chi_dot_prev, dt
+    *(_V, _V, _V, _V, _V),  # w, diag, smooth, pull, rest
+    *(_F8, _V, _M, _I8, _I8, _I8),  # inv_tau, ext_base, ext_A, mp, ms, mh
+    *(types.boolean, _V, _M, _IDX, _M, _I8),  # has_accel, accel_max, src_A, bounds, m
+)
+
+
+@njit(_BUILD_ARGS, cache=True)
 def build_kernel(
     J: FloatArray,
     xdot_ref: FloatArray,
@@ -127,7 +144,7 @@ def build_kernel(
     return P, q, ext, l_vec, u_vec, anchor, braking
 
 
-@njit(cache=True)
+@njit((_V, _V, _V, _M, _V, _V), cache=True)
 def check_kernel(
     x_raw: FloatArray,
     l6: FloatArray,

@@ -565,13 +565,11 @@ def _problem(
     lay = limits.layout
     inv_tau = 1.0 / max(limits.margin_time_s, dt)
     if compiled:
-        # Fresh C-ordered copies (J arrives transposed from the kinematics): the kernel always
-        # sees the same argument types, so it never recompiles in the middle of a run.
         P, q, ext, l_vec, u_vec, anchor, braking = build_kernel(
-            np.array(Ja, order="C"),
-            np.array(va),
-            np.array(ca),
-            np.array(pa),
+            Ja,
+            va,
+            ca,
+            pa,
             dt,
             weights._w_vec,  # type: ignore[attr-defined]
             weights._diag_vec,  # type: ignore[attr-defined]
@@ -725,7 +723,7 @@ def check_and_repair(problem: Problem, x_raw: FloatArray) -> Check:
         return Check(np.zeros(N_DOF), (), (), False, False, "solver returned a non-finite x")
     # The clip and the slacks of _worst_slack, compiled (one call instead of seven).
     x, ax, s_up, worst, wmin = check_kernel(
-        np.array(x_raw, dtype=np.float64),
+        np.asarray(x_raw, dtype=np.float64),
         problem.l,
         problem.u,
         problem.hard_A,
@@ -759,24 +757,3 @@ def check_and_repair(problem: Problem, x_raw: FloatArray) -> Check:
         f"moved toward the feasible anchor by factor {s:.6g}"
     )
     return Check(xs, _names_active(problem, s_up2, worst2), names, True, True, detail)
-
-
-def _warm_up() -> None:
-    """Compile (or load from the disk cache) the kernels of build and check_and_repair with
-    the argument types of every cycle, so no real-time loop compiles in its first cycle."""
-    rows = Rows(("r",), np.eye(N_DOF)[:1], np.array([-1.0]), np.array([1.0]))
-    for accel in (None, (1.0,) * N_DOF):
-        limits = StepLimits(position=rows, velocity=rows, accel_max=accel)
-        p = build(
-            np.zeros((N_DOF, 3)).T,
-            np.zeros(3),
-            np.zeros(N_DOF),
-            np.zeros(N_DOF),
-            0.01,
-            limits,
-            Weights(),
-        )
-        check_and_repair(p, np.zeros(N_DOF))
-
-
-_warm_up()

@@ -8,13 +8,20 @@ slow path would make differently by more than rounding (~1e-16 relative) at a bo
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
 
+# Argument types of the compiled entry points, given explicitly: they compile once, at
+# import (or load from the disk cache), and accept read-only or writable, C- or F-ordered
+# float64 arrays alike, so nothing compiles again in the middle of a run.
+_F8 = types.float64
+_V = types.Array(types.float64, 1, "A", readonly=True)
+_M = types.Array(types.float64, 2, "A", readonly=True)
 
-@njit(cache=True)
+
+@njit((_M, _V, _V, _M, _V, _V, _V, _V, _F8), cache=True)
 def step_keeps_rows(
     A_pos: Array,
     lower: Array,
@@ -47,7 +54,7 @@ def step_keeps_rows(
     return True
 
 
-@njit(cache=True)
+@njit((_M, _V, _V, _V, _F8), cache=True)
 def rows_hold(A: Array, lower: Array, upper: Array, x: Array, tol: float) -> bool:
     """True when lower − tol ≤ A x ≤ upper + tol row by row."""
     for r in range(A.shape[0]):
@@ -57,13 +64,3 @@ def rows_hold(A: Array, lower: Array, upper: Array, x: Array, tol: float) -> boo
         if not (y <= upper[r] + tol and y >= lower[r] - tol):
             return False
     return True
-
-
-def _warm_up() -> None:
-    """Compile (or load from the disk cache) at import, with the loop's argument types."""
-    A, lo, hi, x = np.eye(6), -np.ones(6), np.ones(6), np.zeros(6)
-    step_keeps_rows(A, lo, hi, A, lo, hi, x, x, 0.01)
-    rows_hold(A, lo, hi, x, 1e-9)
-
-
-_warm_up()

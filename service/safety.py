@@ -81,16 +81,17 @@ def scale_into_limits(
             return Governed(np.zeros(6), 0.0, "non-finite input")
     # The common case, compiled: the step keeps every row (stricter than the test below,
     # which lets a row already outside move back).
+    f8 = np.float64
     if step_keeps_rows(
-        position.A,
-        position.lower,
-        position.upper,
-        velocity.A,
-        velocity.lower,
-        velocity.upper,
+        np.asarray(position.A, dtype=f8),
+        np.asarray(position.lower, dtype=f8),
+        np.asarray(position.upper, dtype=f8),
+        np.asarray(velocity.A, dtype=f8),
+        np.asarray(velocity.lower, dtype=f8),
+        np.asarray(velocity.upper, dtype=f8),
         chi,
         chi_dot,
-        dt_s,
+        float(dt_s),
     ):
         return Governed(chi_dot, 1.0, None)
     y0 = position.A @ chi
@@ -138,7 +139,9 @@ def violations(
     stroke). A row already violated at ``chi_prev`` counts only if the step made it worse."""
     out = {"phi": 0, "d": 0, "bend": 0, "stroke": 0}
     x = np.asarray(chi, dtype=float)
-    if rows_hold(position.A, position.lower, position.upper, x, tol):
+    f8 = np.float64
+    A, lo, hi = (np.asarray(a, dtype=f8) for a in (position.A, position.lower, position.upper))
+    if rows_hold(A, lo, hi, x, float(tol)):
         return out  # the common case: every row holds at chi (no residual above tol)
     y = position.A @ x
     res = np.maximum(np.maximum(position.lower - y, y - position.upper), 0.0)

@@ -1,0 +1,54 @@
+"""Every compiled kernel has one signature, fixed at import: inputs that are read-only,
+transposed or writable never trigger a compilation inside a running loop."""
+
+from __future__ import annotations
+
+import numpy as np
+
+import kinematics
+import qp
+from kinematics import compiled as kc
+from qp import compiled as qc
+from service import compiled as sc
+from service.safety import govern, violations
+
+KERNELS = (
+    kc.tip_and_jacobian_kernel,
+    qc.build_kernel,
+    qc.check_kernel,
+    sc.step_keeps_rows,
+    sc.rows_hold,
+)
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    b = np.array(a)
+    b.setflags(write=False)
+    return b
+
+
+def test_kernels_compile_once_for_every_array_kind() -> None:
+    params = kinematics.ManipulatorParams()
+    pos = kinematics.limit_rows(params)
+    vel = kinematics.motor_speed_rows(params)
+    chi = np.array([0.1, 40.0, 0.2, -0.1, 0.3, 0.05])
+    for variant in (np.array, _readonly, lambda a: np.asfortranarray(a)):
+        rows = kinematics.LinearRows(
+            pos.names, variant(pos.A), variant(pos.lower), variant(pos.upper)
+        )
+        speed = kinematics.LinearRows(
+            vel.names, variant(vel.A), variant(vel.lower), variant(vel.upper)
+        )
+        c = variant(chi)
+        p, J = kinematics.tip_and_position_jacobian_chi(params, c)
+        limits = qp.StepLimits(
+            position=qp.Rows.of(rows), velocity=qp.Rows.of(speed), accel_max=(1.0,) * 6
+        )
+        problem = qp.build(
+            variant(J.T).T, p * 0.0 + 1.0, c, np.zeros(6), 0.002, limits, qp.Weights()
+        )
+        res = qp.make_solver("daqp").solve(problem)
+        g = govern(c, variant(res.chi_dot), 0.002, rows, speed)
+        violations(c, c + g.chi_dot * 0.002, rows)
+    for k in KERNELS:
+        assert len(k.signatures) == 1, (k.__name__, k.signatures)
