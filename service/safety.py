@@ -155,14 +155,13 @@ def violations(
 
 def first_non_finite(**values: object) -> str | None:
     """The name of the first argument holding a NaN or inf (arrays or numbers), or None."""
-    for name, v in values.items():
-        if v is None:
-            continue
-        arr = np.asarray(v, dtype=float)
-        # NaN/inf propagate into the sum (of plain floats: cheaper than numpy's reduction
-        # for the loop's 3- and 6-vectors); only a finite overflow needs the exact check.
-        if math.isfinite(sum(arr.ravel().tolist())):
-            continue
+    arrays = [(name, np.asarray(v, dtype=float)) for name, v in values.items() if v is not None]
+    # NaN/inf propagate into one sum over everything (of plain floats: cheaper than numpy's
+    # reductions for the loop's 3- and 6-vectors); only a finite overflow or a bad value
+    # needs the per-argument test.
+    if math.isfinite(sum(sum(a.ravel().tolist()) for _, a in arrays)):
+        return None
+    for name, arr in arrays:
         if not np.isfinite(arr).all():
             return name
     return None

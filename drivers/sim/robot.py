@@ -49,7 +49,18 @@ class Truth:
     the true centreline from the segment-1 base to the tip; ``tip_load_g``.
     """
 
-    __slots__ = ("__dict__", "_m", "_out", "_plant", "_tip", "_w", "_weq", "t_s", "tip_load_g")
+    __slots__ = (
+        "__dict__",
+        "_m",
+        "_out",
+        "_plant",
+        "_tip",
+        "_tip_mm",
+        "_w",
+        "_weq",
+        "t_s",
+        "tip_load_g",
+    )
 
     def __init__(self, plant: Plant, t_s: float) -> None:
         self._plant = plant
@@ -64,12 +75,17 @@ class Truth:
         self._tip = plant.tip_terms(plant.w_dyn)
         self._m = list(plant.transmission._m)
         self._out = list(plant.transmission.output_list())
+        self._tip_mm: Array | None = None
 
-    @cached_property
+    @property
     def tip_mm(self) -> Array:
-        p0, J, dw = self._tip
-        p = p0 if dw is None else p0 + J.dot(dw)
-        return self._plant.world_point(self._out[0], self._out[1], p)
+        # Cached by hand: read every cycle by the runner, where functools.cached_property's
+        # per-instance lock would cost more than the tip itself.
+        if self._tip_mm is None:
+            p0, J, dw = self._tip
+            p = p0 if dw is None else p0 + J.dot(dw)
+            self._tip_mm = self._plant.world_point(self._out[0], self._out[1], p)
+        return self._tip_mm
 
     @cached_property
     def _pose(self) -> tuple[Array, Array]:
