@@ -11,6 +11,8 @@ Cached on disk (``cache=True``): the first process after an install compiles (~2
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numba import njit, types
 from numpy.typing import NDArray
@@ -176,3 +178,55 @@ def check_kernel(
         if wr < wmin:
             wmin = wr
     return x, ax, s_up, worst, wmin
+
+
+@njit((_M, _V, _M, _V, _V), cache=True)
+def free_minimiser(
+    P: FloatArray, q: FloatArray, A: FloatArray, lower: FloatArray, upper: FloatArray
+) -> tuple[FloatArray, bool]:
+    """The unconstrained minimiser x = −P⁻¹q (Cholesky, one step of iterative refinement)
+    and whether it meets every row lower ≤ A x ≤ upper exactly. When it does, it is the
+    QP's solution (the problem is convex and no row is active), so a solver need not run.
+    False also when P is not numerically positive definite."""
+    n = P.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        s = P[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not s > 0.0:
+            return np.zeros(n), False
+        L[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            t = P[i, j]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    x = np.zeros(n)
+    r = np.empty(n)
+    y = np.empty(n)
+    for _ in range(2):  # solve, then refine once against the residual
+        for i in range(n):
+            acc = -q[i]
+            for j in range(n):
+                acc -= P[i, j] * x[j]
+            r[i] = acc
+        for i in range(n):
+            acc = r[i]
+            for k in range(i):
+                acc -= L[i, k] * y[k]
+            y[i] = acc / L[i, i]
+        for i in range(n - 1, -1, -1):
+            acc = y[i]
+            for k in range(i + 1, n):
+                acc -= L[k, i] * r[k]
+            r[i] = acc / L[i, i]
+        for i in range(n):
+            x[i] += r[i]
+    for row in range(A.shape[0]):
+        v = 0.0
+        for j in range(n):
+            v += A[row, j] * x[j]
+        if not (v >= lower[row] and v <= upper[row]):
+            return x, False
+    return x, True

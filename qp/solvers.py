@@ -20,6 +20,7 @@ from typing import Any, ClassVar, Protocol
 import numpy as np
 import scipy.sparse as sp
 
+from qp.compiled import free_minimiser
 from qp.problem import (
     N_DOF,
     FloatArray,
@@ -140,7 +141,10 @@ class PinvSolver:
 class DaqpSolver:
     """DAQP on the dense problem: the 6 box rows as simple bounds, the rest as rows.
 
-    primal_tol is tight (1e-12 rate units), far below the check tolerance."""
+    primal_tol is tight (1e-12 rate units), far below the check tolerance. First, the
+    unconstrained minimiser −P⁻¹q is tried (``qp.compiled.free_minimiser``): when it meets
+    every row it is the solution (convex problem, no active row) and DAQP is not called;
+    iterations are then reported as 0."""
 
     name = "daqp"
 
@@ -157,6 +161,11 @@ class DaqpSolver:
         t0 = time.perf_counter_ns()
         if not problem.valid:
             return _zero_result(problem, Status.INVALID, problem.reason, t0)
+        # Most cycles have no active row: then the unconstrained minimiser meets every row
+        # and is the solution, and DAQP need not run (the check below decides as always).
+        x_free, free = free_minimiser(problem.P, problem.q, problem.A, problem.l, problem.u)
+        if free:
+            return _finish(problem, x_free, 0, t0, "daqp", _braking_note(problem))
         if self._limits is not problem.limits:
             # DAQP needs writable buffers; the problem's A is shared and read-only.
             self._A_general = np.array(problem.A[N_DOF:], dtype=np.float64, order="C")

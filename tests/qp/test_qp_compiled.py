@@ -7,7 +7,8 @@ import qp_test_rows as R
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from qp import Weights, build
+from qp import Weights, build, make_solver
+from qp.compiled import free_minimiser
 from qp.problem import _worst_slack, check_and_repair
 
 WEIGHTS = (
@@ -88,3 +89,44 @@ def test_check_matches_the_numpy_slacks(seed: int, spread: float) -> None:
         _, _, worst2 = _worst_slack(problem, check.chi_dot)
         assert (worst2 >= -problem.hard_tol).all()
         assert check.violated
+
+
+@settings(max_examples=150, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), speed=st.sampled_from([1.0, 30.0, 300.0]))
+def test_free_minimiser_is_the_qp_solution_when_no_row_binds(seed: int, speed: float) -> None:
+    # Against an independent solve (DAQP through qpsolvers, which takes no shortcut): when
+    # the unconstrained minimiser meets every row it is the solution; when it does not,
+    # the shortcut declines (slow references push rows into play).
+    rng = np.random.default_rng(seed)
+    problem = build(
+        R.random_jacobian(rng),
+        rng.normal(0.0, speed, 3),
+        R.random_chi_inside(rng, 1.0),
+        rng.normal(0.0, 0.5, 6),
+        0.002,
+        R.limits(accel=bool(seed % 2)),
+        WEIGHTS[seed % 2],
+    )
+    x, free = free_minimiser(problem.P, problem.q, problem.A, problem.l, problem.u)
+    x_unc = np.linalg.solve(problem.P, -problem.q)
+    ax = problem.A @ x_unc
+    inside = bool((ax >= problem.l - 1e-9).all() and (ax <= problem.u + 1e-9).all())
+    if free:
+        # Stationarity P x + q = 0 to rounding (P is ill-conditioned, ~1e8, so x itself is
+        # only determined to ~1e-8 relative in its weak directions).
+        scale = np.linalg.norm(problem.P) * np.linalg.norm(x) + np.linalg.norm(problem.q)
+        assert np.linalg.norm(problem.P @ x + problem.q) <= 1e-12 * scale
+        ref = make_solver("qpsolvers:daqp").solve(problem)
+        np.testing.assert_allclose(x, ref.chi_dot, rtol=1e-6, atol=1e-7)
+        assert make_solver("daqp").solve(problem).iterations == 0
+    else:
+        ax_x = problem.A @ x
+        assert not inside or not ((ax_x >= problem.l).all() and (ax_x <= problem.u).all())
+
+
+def test_free_minimiser_declines_an_indefinite_cost() -> None:
+    P = np.eye(6)
+    P[2, 2] = -1.0
+    A = np.eye(6)
+    _, free = free_minimiser(P, np.ones(6), A, -np.ones(6) * 10, np.ones(6) * 10)
+    assert not free
