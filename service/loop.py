@@ -228,7 +228,10 @@ class ServoLoop:
             z3,
             J,
         )
-        out = self.controller.step(inp)
+        try:
+            out = self.controller.step(inp)
+        except Exception:  # best effort: a failing controller is held in its first cycle
+            out = ControlOutput(z6, z3, "ERROR")
         govern(self.chi, out.chi_dot, self.loop.period_s, self.position_rows, self.velocity_rows)
         violations(self.chi, self.chi, self.position_rows)
 

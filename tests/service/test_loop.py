@@ -196,3 +196,29 @@ def test_sustained_overruns_fault_only_with_deadlines() -> None:
         loop.run_until(0.1)
         assert loop.stats.overruns > 0
         assert loop.state.state is expect
+
+
+class _BrokenController:
+    """A controller whose step always raises (a bug): the loop must hold, never crash."""
+
+    name = "broken"
+
+    def step(self, inp: object) -> object:
+        raise RuntimeError("bug in the control law")
+
+    def reset(self, chi: np.ndarray) -> None:
+        return None
+
+
+def test_a_raising_controller_is_held_from_construction_on() -> None:
+    # The constructor's dry pass (it loads the compiled kernels) must survive it too.
+    robot = IdealRobot(P)
+    loop = ServoLoop(P, robot, robot, robot, _BrokenController(), LoopParams(feedback="open"))  # type: ignore[arg-type]
+    chi0 = loop.chi.copy()
+    loop.command("enable")
+    loop.set_reference(short_line(loop))
+    for _ in range(5):
+        rec = loop.run_cycle()
+        assert rec.qp_status == "ERROR"
+    np.testing.assert_array_equal(loop.chi, chi0)
+    assert loop.state.state is OperatingState.ENABLED
