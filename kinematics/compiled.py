@@ -31,14 +31,14 @@ _COEFFS = np.zeros((5, _N))
 _COEFFS[0], _COEFFS[1], _COEFFS[2] = _CA, _CB, _CC
 _COEFFS[3, 1:], _COEFFS[4, 1:] = _CDA, _CDB
 _COEFFS.setflags(write=False)
-_START = (0, 0, 0, 1, 1)
 
-# Argument types of the compiled entry points, given explicitly: they compile once, at
-# import (or load from the disk cache), and accept read-only or writable, C- or F-ordered
-# float64 arrays alike, so nothing compiles again in the middle of a run.
-_F8 = types.float64
-_V = types.Array(types.float64, 1, "A", readonly=True)
-_M = types.Array(types.float64, 2, "A", readonly=True)
+# Argument types of every compiled entry point of the project (qp and service use these
+# too), given explicitly: each compiles once, at import (or loads from the disk cache), and
+# accepts read-only or writable, C- or F-ordered float64 arrays alike, so nothing compiles
+# again in the middle of a run.
+F8 = types.float64
+VECTOR = types.Array(types.float64, 1, "A", readonly=True)
+MATRIX = types.Array(types.float64, 2, "A", readonly=True)
 
 
 @njit(cache=True)
@@ -116,7 +116,7 @@ def _columns(arc: Array, v0: float, v1: float, v2: float, cols: Array) -> None:
             cols[k, i] = arc[12 + 3 * k + i] - (r0 * n0 + r1 * n1 + r2 * n2)
 
 
-@njit((_F8, _F8, _F8, _F8, _V, types.boolean, _M), cache=True)
+@njit((F8, F8, F8, F8, VECTOR, types.boolean, MATRIX), cache=True)
 def tip_and_jacobian_kernel(
     L1: float, Ln: float, L2: float, Lg: float, chi: Array, jacobian: bool, coeffs: Array
 ) -> tuple[Array, Array]:

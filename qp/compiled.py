@@ -17,24 +17,20 @@ import numpy as np
 from numba import njit, types
 from numpy.typing import NDArray
 
+from kinematics.compiled import F8, MATRIX, VECTOR
+
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.intp]
 
-# Argument types of the compiled entry points, given explicitly: they compile once, at
-# import (or load from the disk cache), and accept read-only or writable, C- or F-ordered
-# float64 arrays alike, so nothing compiles again in the middle of a run.
-_F8 = types.float64
-_V = types.Array(types.float64, 1, "A", readonly=True)
-_M = types.Array(types.float64, 2, "A", readonly=True)
 _I8 = types.int64
 _IDX = types.Array(types.intp, 2, "A", readonly=True)
 
 
 _BUILD_ARGS = (
-    *(_M, _V, _V, _V, _F8),  # J, xdot_ref, chi, chi_dot_prev, dt
-    *(_V, _V, _V, _V, _V),  # w, diag, smooth, pull, rest
-    *(_F8, _V, _M, _I8, _I8, _I8),  # inv_tau, ext_base, ext_A, mp, ms, mh
-    *(types.boolean, _V, _M, _IDX, _M, _I8),  # has_accel, accel_max, src_A, bounds, m
+    *(MATRIX, VECTOR, VECTOR, VECTOR, F8),  # J, xdot_ref, chi, chi_dot_prev, dt
+    *(VECTOR, VECTOR, VECTOR, VECTOR, VECTOR),  # w, diag, smooth, pull, rest
+    *(F8, VECTOR, MATRIX, _I8, _I8, _I8),  # inv_tau, ext_base, ext_A, mp, ms, mh
+    *(types.boolean, VECTOR, MATRIX, _IDX, MATRIX, _I8),  # has_accel, accel_max, src_A, bounds, m
 )
 
 
@@ -146,7 +142,7 @@ def build_kernel(
     return P, q, ext, l_vec, u_vec, anchor, braking
 
 
-@njit((_V, _V, _V, _M, _V, _V), cache=True)
+@njit((VECTOR, VECTOR, VECTOR, MATRIX, VECTOR, VECTOR), cache=True)
 def check_kernel(
     x_raw: FloatArray,
     l6: FloatArray,
@@ -180,7 +176,7 @@ def check_kernel(
     return x, ax, s_up, worst, wmin
 
 
-@njit((_M, _V, _M, _V, _V), cache=True)
+@njit((MATRIX, VECTOR, MATRIX, VECTOR, VECTOR), cache=True)
 def free_minimiser(
     P: FloatArray, q: FloatArray, A: FloatArray, lower: FloatArray, upper: FloatArray
 ) -> tuple[FloatArray, bool]:

@@ -8,20 +8,15 @@ slow path would make differently by more than rounding (~1e-16 relative) at a bo
 from __future__ import annotations
 
 import numpy as np
-from numba import njit, types
+from numba import njit
 from numpy.typing import NDArray
+
+from kinematics.compiled import F8, MATRIX, VECTOR
 
 Array = NDArray[np.float64]
 
-# Argument types of the compiled entry points, given explicitly: they compile once, at
-# import (or load from the disk cache), and accept read-only or writable, C- or F-ordered
-# float64 arrays alike, so nothing compiles again in the middle of a run.
-_F8 = types.float64
-_V = types.Array(types.float64, 1, "A", readonly=True)
-_M = types.Array(types.float64, 2, "A", readonly=True)
 
-
-@njit((_M, _V, _V, _M, _V, _V, _V, _V, _F8), cache=True)
+@njit((MATRIX, VECTOR, VECTOR, MATRIX, VECTOR, VECTOR, VECTOR, VECTOR, F8), cache=True)
 def step_keeps_rows(
     A_pos: Array,
     lower: Array,
@@ -54,7 +49,7 @@ def step_keeps_rows(
     return True
 
 
-@njit((_M, _V, _V, _V, _F8), cache=True)
+@njit((MATRIX, VECTOR, VECTOR, VECTOR, F8), cache=True)
 def rows_hold(A: Array, lower: Array, upper: Array, x: Array, tol: float) -> bool:
     """True when lower − tol ≤ A x ≤ upper + tol row by row."""
     for r in range(A.shape[0]):
