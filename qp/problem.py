@@ -361,20 +361,6 @@ class _Layout:
             "+".join(names[k] for k, _ in mem) for mem in members[N_DOF:]
         )
         self.m = m
-        # The margin ramp's factor on every entry of ext (1/τ on the position rows' bounds,
-        # 1 elsewhere), for the last τ used: one product per cycle instead of two slices.
-        self._ramp: tuple[float, FloatArray] = (math.nan, np.ones(2 * mh + 2))
-
-    def ramp(self, inv_tau: float) -> FloatArray:
-        """The factor vector for ``inv_tau`` (1/s), cached for the last value asked."""
-        cached = self._ramp
-        if cached[0] != inv_tau:
-            vec = np.ones(2 * self.mh + 2)
-            vec[: self.mp] = inv_tau
-            vec[self.mh : self.mh + self.mp] = inv_tau
-            cached = (inv_tau, _readonly(vec))
-            self._ramp = cached  # one assignment: a concurrent reader sees old or new
-        return cached[1]
 
 
 class Problem(NamedTuple):
@@ -648,7 +634,8 @@ def _arithmetic_reference(
     hi = ext[mh : 2 * mh]
     np.minimum(lo, 0.0, out=lo)
     np.maximum(hi, 0.0, out=hi)
-    ext *= lay.ramp(inv_tau)  # position rows' lo and hi times 1/τ (the rest times 1)
+    lo[: lay.mp] *= inv_tau
+    hi[: lay.mp] *= inv_tau
 
     anchor = lay.zero6
     braking = False

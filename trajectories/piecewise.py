@@ -127,6 +127,10 @@ class PiecewiseTrajectory:
         idx = np.searchsorted(self._t_start, t, side="right") - 1
         return np.clip(idx, 0, len(self.segments) - 1)
 
+    def _scalar_index(self, t: float) -> int:
+        """The segment index at one time (``_index`` for a plain float, by bisection)."""
+        return max(0, min(bisect.bisect_right(self._t_start_list, t) - 1, len(self.segments) - 1))
+
     def sample_array(self, t_s: ArrayLike) -> Samples:
         """Reference at each time in ``t_s`` (s): p mm, v mm/s, a mm/s², j mm/s³, each
         (n, 3) for n times, or (3,) for a scalar. NaN times raise."""
@@ -149,7 +153,7 @@ class PiecewiseTrajectory:
         t = float(t_s)
         if not math.isfinite(t):
             raise TrajectoryError("t_s", "times must be finite")
-        i = max(0, min(bisect.bisect_right(self._t_start_list, t) - 1, len(self.segments) - 1))
+        i = self._scalar_index(t)
         seg = self.segments[i]
         if isinstance(seg, MotionSegment) and isinstance(seg.path, LinePath):
             # The loop's one sample per cycle: a straight edge needs no array machinery.
@@ -168,8 +172,7 @@ class PiecewiseTrajectory:
         t = float(t_s)
         if not math.isfinite(t):
             raise TrajectoryError("t_s", f"must be finite, got {t_s!r}")
-        i = max(0, min(bisect.bisect_right(self._t_start_list, t) - 1, len(self.segments) - 1))
-        return self._infos[i]
+        return self._infos[self._scalar_index(t)]
 
     def segment_infos(self) -> tuple[SegmentInfo, ...]:
         """All segments in order with their time spans."""

@@ -194,7 +194,7 @@ def test_make_solver_rejects_unknown_names() -> None:
         make_solver("qpsolvers:no_such_backend")
 
 
-def test_margin_ramp_cache_follows_the_cycle_time() -> None:
+def test_margin_ramp_follows_the_cycle_time() -> None:
     # One StepLimits shared across cycle times (τ = 0 ramps at 1/dt): each build must match
     # a build on fresh limits, whatever dt the previous build used.
     shared = R.limits(margin_time_s=0.0)
