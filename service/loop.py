@@ -211,8 +211,9 @@ class ServoLoop:
 
     def _warm_up(self) -> None:
         """One dry pass of the cycle's numerics (kinematics, controller, governor, violation
-        check) on this loop's own rows and types, with no effect on the robot: the compiled
-        kernels load, or compile, now rather than in the first cycle of a real-time run."""
+        check) on this loop's own rows, with no effect on the robot: the controller's
+        per-rows set-up (the QP layout) and the solver's first call happen now. Without it
+        the first real-time cycle took 3.6 ms instead of 0.3 ms (an overrun at 2 ms)."""
         p, J = kinematics.tip_and_position_jacobian_chi(self.params, self.chi)
         z6, z3 = np.zeros(6), np.zeros(3)
         inp = ControlInput(
