@@ -37,8 +37,8 @@ import qp
 import trajectories
 from drivers.clock import WallClock
 from drivers.interfaces import MotorState, TrackerSample
-from service.controllers import QPController, QPLawParams
-from service.loop import CycleRecord, LoopParams, ServoLoop
+from service.control.controllers import QPController, QPLawParams
+from service.control.loop import CycleRecord, LoopParams, ServoLoop
 from service.telemetry import RerunTelemetry, TelemetryParams
 
 Array = NDArray[np.float64]

@@ -26,8 +26,8 @@ from typing import Any
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from service.config.load import load_scenario
 from service.runner import run_scenario
-from service.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = [(loop, load) for loop in ("open", "closed") for load in (0, 100)]

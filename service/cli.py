@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 import kinematics
+from drivers.interfaces import LinkError
 
 
 def _cmd_vertices(args: argparse.Namespace) -> int:
@@ -121,8 +122,8 @@ def _add_telemetry_args(p: argparse.ArgumentParser, multi: bool) -> None:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    from service.config.load import load_scenario
     from service.runner import run_scenario
-    from service.scenario import load_scenario
 
     sc = load_scenario(args.scenario, (args.set or []) + _telemetry_overrides(args))
     res = run_scenario(sc)
@@ -138,8 +139,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 def _cmd_paper(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from service.config.scenario import apply_overrides
     from service.paper import run_paper, table_markdown, write_report
-    from service.scenario import apply_overrides
 
     base = apply_overrides({}, (args.set or []) + _telemetry_overrides(args))
 
@@ -259,8 +260,8 @@ def _add_executor_args(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    from service.api.config import load_serve_config
     from service.api.server import serve
+    from service.config.serve import load_serve_config
 
     overrides = list(args.set or [])
     if args.host is not None:
@@ -268,7 +269,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     if args.port is not None:
         overrides.append(f"serve.port={args.port}")
     sc, settings = load_serve_config(args.config, overrides + _telemetry_overrides(args))
-    from service import build
+    from service.config import build
     from service.telemetry import open_telemetry, params_from_scenario
 
     sink = open_telemetry(params_from_scenario(sc), build.manipulator_params(sc))
@@ -283,8 +284,8 @@ def _cmd_watch(args: argparse.Namespace) -> int:
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
     """Serve the simulator as a motor board (UDP) and a Polaris Vega (TCP) on the wall clock."""
-    from service.hardware import build_emulator
-    from service.scenario import load_scenario, scenario_from_dict
+    from service.config.build import build_emulator
+    from service.config.load import load_scenario, scenario_from_dict
 
     sc = load_scenario(args.scenario, args.set or []) if args.scenario else scenario_from_dict({})
     emu = build_emulator(sc, args.host, args.board_port, args.vega_port).start()
@@ -379,6 +380,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, OSError) as exc:
         print(f"contiq: error: {exc}", file=sys.stderr)
         return 2
+    except LinkError as exc:  # a device that does not answer, or a link that failed
+        print(f"contiq: error: {exc}", file=sys.stderr)
+        return 3
 
 
 if __name__ == "__main__":

@@ -16,8 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from service.config.load import scenario_from_dict
+from service.config.scenario import Scenario
 from service.runner import RunResult, run_scenario
-from service.scenario import Scenario, scenario_from_dict
 from service.telemetry import case_rrd_path
 
 # The paper's Table (§IV.C): mean and max error in mm.

@@ -1,8 +1,9 @@
-"""Run one scenario on the built-in simulator and summarise it (``contiq run``)."""
+"""Run one scenario and summarise it (``contiq run``): on the built-in simulator in
+lock-step, or on the devices of its [hardware] section on the wall clock. The loop comes
+from the one builder (service.config.build), as it does for ``contiq serve``."""
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -11,18 +12,19 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-import kinematics
-from service import build
-from service.calibration import calibrated_widths
-from service.controllers import QPLawParams
-from service.loop import CycleRecord, ServoLoop, TelemetrySink
-from service.scenario import FaultEvent, Scenario
-from service.state import OperatingState
+from service.config import build
+from service.config.scenario import FaultEvent, Scenario
+from service.control.controllers import QPController
+from service.control.loop import CycleRecord, ServoLoop, TelemetrySink
+from service.control.state import OperatingState
 from service.telemetry import RerunTelemetry, open_telemetry, params_from_scenario
 
 Array = NDArray[np.float64]
 
+#: How long the loop watches the tracker before enabling (s): in lock-step simulation, and
+#: on the wall clock (the devices' first frames and the link's handshake settle).
 SYNC_S = 0.1
+SYNC_HW_S = 0.3
 
 
 def _stats(values: list[float] | Array) -> dict[str, float]:
@@ -107,57 +109,43 @@ def _run(
     telemetry: TelemetrySink | None,
     progress: Callable[[float], None] | None,
 ) -> RunResult:
-    if sc.hardware is not None:
-        from service.hardware import run_on_hardware
+    plant = build.open_plant(sc)
+    try:
+        return _run_on(sc, plant, telemetry, progress)
+    finally:
+        plant.close()
 
-        result: RunResult = run_on_hardware(sc, telemetry, progress)
-        return result
-    params, robot, chi0 = build.simulated_robot(sc)
-    calibration: dict[str, Any] | None = None
-    backlash = build.compensation_params(sc)
-    if sc.compensation.identify:
-        # The paper's motion calibration, done on this robot with its tracker.
-        G = build.actuation_gain(sc, params)
-        m0 = kinematics.motors_from_chi(params, chi0)
-        if G is not None:
-            m0 = G @ m0
-        widths, calibration = calibrated_widths(
-            robot.link,
-            robot.tracker,
-            robot.clock,
-            m0,
-            sc.compensation.identify_fraction,
-            np.asarray(np.linalg.inv(robot.tracker.marker_from_base_nominal), dtype=np.float64),
-        )
-        backlash = dataclasses.replace(backlash, widths_mm=widths)
-    loop_params = build.loop_params(sc)
-    loop = ServoLoop(
-        params,
-        robot.link,
-        robot.tracker,
-        robot.clock,
-        build.make_controller(sc, params),
-        loop_params,
-        safety=build.safety_params(sc),
-        estimator=build.estimator_params(sc),
-        backlash=backlash,
-        position_rows=kinematics.limit_rows(params, sc.limits.n_sides),
-        telemetry=telemetry,
-        paper_feedback=sc.controller.type == "paper",
-        registration=robot.tracker.marker_from_base_nominal,
-        actuation_gain=build.actuation_gain(sc, params),
-    )
+
+def _run_on(
+    sc: Scenario,
+    plant: build.Plant,
+    telemetry: TelemetrySink | None,
+    progress: Callable[[float], None] | None,
+) -> RunResult:
+    """One run on ``plant``: the simulator in lock-step (truth and timed faults) or the
+    devices of [hardware] on the wall clock (no truth: ``error_mm.true`` is NaN and the
+    measured error, the tracker against the reference at each frame's acquisition time, is
+    the accuracy figure). A link or tracker failure faults the loop; the run then ends and
+    its summary and recording are kept."""
+    robot = plant.robot
+    built = build.build_loop(sc, plant, telemetry)
+    loop, params = built.loop, built.params
     rerun_sink = telemetry if isinstance(telemetry, RerunTelemetry) else None
     if rerun_sink is not None:
         rerun_sink.attach(loop)
-        registration = getattr(robot.tracker, "marker_from_base_nominal", None)
-        if registration is not None:
-            rerun_sink.log_registration(registration)
+        if robot is not None:
+            rerun_sink.log_registration(plant.registration)
     trace = RunTrace()
     wall0 = time.perf_counter()
     # Watch the tracker for a moment before enabling, so a closed loop starts from where the
     # tip really is (a loaded tip sags by many millimetres from the model's straight pose).
-    loop.run_until(robot.clock.now_s() + SYNC_S)
+    loop.run_until(plant.clock.now_s() + (SYNC_HW_S if plant.realtime else SYNC_S))
+    if plant.realtime and loop.state.state is not OperatingState.FAULT:
+        # Planning and logging the reference pauses the command stream for longer than the
+        # board's watchdog allows: hold explicitly; the loop's next command resumes.
+        hold = getattr(plant.link, "hold", None)
+        if callable(hold):
+            hold()
     auto_hz = None
     if (
         sc.controller.loop == "closed"
@@ -169,13 +157,12 @@ def _run(
         auto_hz = build.natural_frequency_from_sag_hz(
             loop.estimator.correction_mm, sc.estimator.gravity_dir
         )
-        loop.estimator.params = dataclasses.replace(loop.estimator.params, plant_hz=auto_hz)
-        law = getattr(loop.controller, "law", None)
-        if isinstance(law, QPLawParams) and sc.controller.lead:
+        loop.set_plant_model(auto_hz)
+        if isinstance(built.controller, QPController) and sc.controller.lead:
             t1, t2 = build.lead_terms(
                 auto_hz, sc.estimator.plant_damping, sc.estimator.actuator_tau_s
             )
-            loop.controller.law = dataclasses.replace(law, lead_s=t1, lead2_s2=t2)  # type: ignore[attr-defined]
+            built.controller.set_law(lead_s=t1, lead2_s2=t2)
     ref = build.make_reference(sc, params, loop.feedback_tip())
     if rerun_sink is not None:
         rerun_sink.log_reference(ref)
@@ -186,46 +173,50 @@ def _run(
 
     def on_record(rec: CycleRecord) -> None:
         nonlocal last_frame
-        t_ref = rec.t_s - loop.reference_t0_s
-        label = segment_at(t_ref) if segment_at is not None else None
-        in_window = label is None or label.kind != "approach"
-        trace.t_s.append(rec.t_s)
-        trace.p_d_mm.append(rec.p_d_mm)
-        truth = robot.truth()
-        trace.p_true_mm.append(np.asarray(truth.tip_mm, dtype=float))
-        if rerun_sink is not None:
-            rerun_sink.submit_truth(rec, truth.tip_mm, lambda: truth.backbone_mm)
-        trace.p_cmd_mm.append(rec.p_model_mm)
-        trace.in_window.append(bool(in_window) and t_ref <= ref.duration_s)
-        trace.segment_label.append(label.label if label is not None else "")
+        if robot is not None:
+            t_ref = rec.t_s - loop.reference_t0_s
+            label = segment_at(t_ref) if segment_at is not None else None
+            in_window = label is None or label.kind != "approach"
+            trace.t_s.append(rec.t_s)
+            trace.p_d_mm.append(rec.p_d_mm)
+            truth = robot.truth()
+            trace.p_true_mm.append(np.asarray(truth.tip_mm, dtype=float))
+            if rerun_sink is not None:
+                rerun_sink.submit_truth(rec, truth.tip_mm, lambda: truth.backbone_mm)
+            trace.p_cmd_mm.append(rec.p_model_mm)
+            trace.in_window.append(bool(in_window) and t_ref <= ref.duration_s)
+            trace.segment_label.append(label.label if label is not None else "")
         sample = loop.last_meas
         if sample is not None and sample.frame != last_frame and sample.position_mm is not None:
             last_frame = sample.frame
-            p_d_then, _, _ = ref.sample(sample.timestamp_s - loop.reference_t0_s)
             t_then = sample.timestamp_s - loop.reference_t0_s
             lab = segment_at(t_then) if segment_at is not None else None
             if (lab is None or lab.kind != "approach") and 0.0 <= t_then <= ref.duration_s:
+                p_d_then, _, _ = ref.sample(t_then)
                 trace.meas_t_s.append(sample.timestamp_s)
                 trace.meas_mm.append(np.asarray(sample.position_mm, dtype=float))
                 trace.meas_err_mm.append(float(np.linalg.norm(sample.position_mm - p_d_then)))
 
     loop.on_record = on_record
-    loop.command("enable")
+    if loop.state.state is not OperatingState.FAULT:
+        loop.command("enable")
     loop.set_reference(ref)
     t_end = min(loop.reference_t0_s + ref.duration_s + sc.settle_s, sc.max_duration_s)
-    period = loop_params.period_s
-    t_next = robot.clock.now_s()
+    period = loop.loop.period_s
+    clock = plant.clock
+    t_next = clock.now_s()
     next_progress = 0.0
-    while t_next < t_end - 1e-12:
-        now = robot.clock.now_s()
-        while pending and pending[0].t_s <= now:
-            ev = pending.pop(0)
-            _apply_fault(robot, loop, ev, now)
-            if ev.duration_s is not None:
-                active.append((now + ev.duration_s, ev))
-        for item in [a for a in active if a[0] <= now]:
-            _end_fault(robot, item[1])
-            active.remove(item)
+    while t_next < t_end - 1e-12 and loop.state.state is not OperatingState.FAULT:
+        now = clock.now_s()
+        if robot is not None:
+            while pending and pending[0].t_s <= now:
+                ev = pending.pop(0)
+                _apply_fault(robot, loop, ev, now)
+                if ev.duration_s is not None:
+                    active.append((now + ev.duration_s, ev))
+            for item in [a for a in active if a[0] <= now]:
+                _end_fault(robot, item[1])
+                active.remove(item)
         loop.run_cycle()
         if loop.state.state is OperatingState.FAULT:
             break
@@ -233,14 +224,24 @@ def _run(
             progress(min(1.0, now / t_end))
             next_progress = now + 1.0
         t_next += period
-        robot.clock.sleep_until(t_next)
+        if plant.realtime and t_next < clock.now_s() - period:
+            t_next = clock.now_s()  # after a long stall, do not burst to catch up
+        clock.sleep_until(t_next)
     wall = time.perf_counter() - wall0
-    robot.link.close()
-    summary = summarise(sc, loop, trace, robot.clock.now_s(), wall)
-    if calibration is not None:
-        summary["calibration"] = calibration
+    plant.close()
+    summary = summarise(sc, loop, trace, clock.now_s(), wall)
+    if built.calibration is not None:
+        summary["calibration"] = built.calibration
     if auto_hz is not None:
         summary["estimator_plant_hz"] = round(auto_hz, 3)
+    if plant.hardware is not None and sc.hardware is not None:
+        link, tracker = plant.link, plant.tracker
+        summary["hardware"] = {
+            "board": sc.hardware.board,
+            "tracker": sc.hardware.tracker,
+            "board_counters": dict(getattr(getattr(link, "stats", None), "last_board", {})),
+            "tracker_counts": dict(getattr(tracker, "counts", {})),
+        }
     if rerun_sink is not None:
         rerun_sink.drain()
         summary["telemetry"] = rerun_sink.counts()

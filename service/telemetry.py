@@ -1,10 +1,11 @@
 """Rerun telemetry, off the control thread (docs/telemetry.md lists every entity).
 
-The servo loop hands each :class:`~service.loop.CycleRecord` to :meth:`RerunTelemetry.submit`,
-which only appends it to a bounded queue (a ``collections.deque``: one producer, one
-consumer, no lock on the producer's side) and never waits: when the queue holds
-``queue_size`` records the new one is dropped and counted. A logger thread wakes every
-``flush_interval_s``, takes everything queued, stacks the rows into arrays and sends one
+The servo loop hands each :class:`~service.control.loop.CycleRecord` to
+:meth:`RerunTelemetry.submit`, which only appends it to a bounded queue (a
+``collections.deque``: one producer, one consumer, no lock on the producer's side) and
+never waits: when the queue holds ``queue_size`` records the new one is dropped and
+counted. A logger thread wakes every ``flush_interval_s``, takes everything queued, stacks
+the rows into arrays and sends one
 column chunk per entity with ``RecordingStream.send_columns``, so the per-record cost on
 the control thread is one length check and one append.
 
@@ -34,9 +35,9 @@ from numpy.typing import ArrayLike, NDArray
 
 import kinematics
 from kinematics import ManipulatorParams
-from service.loop import CycleRecord, Reference, ServoLoop
-from service.scenario import Scenario
-from service.state import OperatingState, StateMachine
+from service.config.scenario import Scenario
+from service.control.loop import CycleRecord, Reference, ServoLoop
+from service.control.state import OperatingState, StateMachine
 
 if TYPE_CHECKING:
     import rerun as rr

@@ -365,6 +365,7 @@ class Plant:
         self._lin_w = we.reshape(-1).copy()
         self._lin_p = fw.P[0, -1].copy()
         self._lin_J = lg[2:5].copy()
+        self._obs_w, self._obs_p, self._obs_J = self._lin_w, self._lin_p, self._lin_J
         self._t_corrector = self.t_s
         a = self._actuation(out)
         return self.chain.H_quad @ we.reshape(-1) - self.chain.GtK @ a - lg[0]
@@ -479,34 +480,45 @@ class Plant:
             self._pose = base_pose(self.geo, out[0], out[1])
         return self._pose
 
-    def tip_terms(self, w: Array) -> tuple[Array, Array, Array | None]:
+    def tip_terms(self, w: Array, observer: bool = False) -> tuple[Array, Array, Array | None]:
         """The tip linearisation valid at shape ``w`` (2n,): (p₀, J, dw) with the tip at
         p₀ + J dw in the chain frame (mm; J in mm/rad), or dw = None when p₀ is exact.
 
         Re-linearises (one exact forward pass at ``w``) in exact mode or when
-        max|w - w_lin| > ``tip_linearisation_rad``, as every tip evaluation does. The
-        arrays returned are never modified later (a re-linearisation rebinds them), so
-        they can be kept to evaluate the tip afterwards."""
-        dw = w - self._lin_w
-        if self.params.exact:
-            relinearise = True
-        elif float(dw.dot(dw)) <= self._lin_dot_bound:
-            # |dw|_∞ ≤ |dw|₂: the dot product settles the common case at a third of the cost.
-            relinearise = False
-        else:
-            relinearise = float(np.abs(dw).max()) > self.params.tip_linearisation_rad
-        if relinearise:
+        max|w - w_lin| > ``tip_linearisation_rad``. The plant's own evaluations (the
+        tracker's frames) keep the new linearisation; an ``observer`` (metrics, telemetry,
+        the API's true tip) uses the plant's when it is valid and otherwise a cache of its
+        own, so what anybody looks at never changes the plant's later tips. The arrays
+        returned are never modified later (a re-linearisation rebinds them), so they can
+        be kept to evaluate the tip afterwards."""
+        if observer and not self.params.exact and not self._relinearise(w, self._lin_w):
+            return self._lin_p, self._lin_J, w - self._lin_w
+        lin_w = self._obs_w if observer else self._lin_w
+        dw = w - lin_w
+        if self.params.exact or self._relinearise(w, lin_w):
             F = np.zeros((3, self.n, 2, 3))
             F[:, -1, 1, :] = np.eye(3)
             fw = self.chain.forward(w.reshape(1, self.n, 2))
-            self._lin_w = w.copy()
-            self._lin_p = fw.P[0, -1].copy()
-            self._lin_J = self.chain.load_gradient(fw, F).reshape(3, -1)
-            return self._lin_p, self._lin_J, None
+            p = fw.P[0, -1].copy()
+            J = self.chain.load_gradient(fw, F).reshape(3, -1)
+            if observer:
+                self._obs_w, self._obs_p, self._obs_J = w.copy(), p, J
+            else:
+                self._lin_w, self._lin_p, self._lin_J = w.copy(), p, J
+            return p, J, None
+        if observer:
+            return self._obs_p, self._obs_J, dw
         return self._lin_p, self._lin_J, dw
 
-    def _tip_chain(self, w: Array) -> Array:
-        p0, J, dw = self.tip_terms(w)
+    def _relinearise(self, w: Array, lin_w: Array) -> bool:
+        dw = w - lin_w
+        if float(dw.dot(dw)) <= self._lin_dot_bound:
+            # |dw|_∞ ≤ |dw|₂: the dot product settles the common case at a third of the cost.
+            return False
+        return float(np.abs(dw).max()) > self.params.tip_linearisation_rad
+
+    def _tip_chain(self, w: Array, observer: bool = False) -> Array:
+        p0, J, dw = self.tip_terms(w, observer)
         return p0.copy() if dw is None else p0 + J.dot(dw)
 
     def world_point(self, phi_rad: float, d_mm: float, p_chain_mm: Array) -> Array:
@@ -534,9 +546,10 @@ class Plant:
         return self.world_point(out[0], out[1], self._tip_chain(self.w_dyn))
 
     def tip_static_mm(self) -> Array:
-        """Tip at the current static equilibrium (no dynamics), base frame, mm."""
+        """Tip at the current static equilibrium (no dynamics), base frame, mm (an
+        observer's evaluation: it never changes the plant's linearisation)."""
         out = self.transmission.output_list()
-        return self.world_point(out[0], out[1], self._tip_chain(self.w_eq))
+        return self.world_point(out[0], out[1], self._tip_chain(self.w_eq, observer=True))
 
     def tip_exact_mm(self) -> Array:
         """Tip from the exact forward kinematics of the current shape (no linearisation)."""

@@ -69,10 +69,9 @@ class Truth:
         # The plant rebinds (never mutates) these arrays each step: references suffice.
         self._w = plant.w_dyn
         self._weq = plant.w_eq
-        # Taken now, as evaluating the tip at once did: a re-linearisation that it triggers
-        # happens at this time whether or not tip_mm is read, so the plant's later tips
-        # (and the tracker's) do not depend on what the caller looks at.
-        self._tip = plant.tip_terms(plant.w_dyn)
+        # An observer's linearisation: taking a snapshot (or not) never changes the plant's
+        # later tips, nor the tracker's frames.
+        self._tip = plant.tip_terms(plant.w_dyn, observer=True)
         self._m = list(plant.transmission._m)
         self._out = list(plant.transmission.output_list())
         self._tip_mm: Array | None = None

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 from websockets.sync.client import ClientConnection, connect
 
-from service.api.config import TOKEN_ENV
+from service.config.serve import TOKEN_ENV
 
 POLL_S = 0.02
 

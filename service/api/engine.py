@@ -25,7 +25,7 @@ import time
 from collections import deque
 from concurrent.futures import Future
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,10 +33,8 @@ from numpy.typing import NDArray
 import kinematics
 import qp
 import trajectories
-from drivers.interfaces import ActuatorLink, Clock, Tracker
+from drivers.interfaces import LinkError
 from kinematics import LinearRows, ManipulatorParams
-from service import build
-from service.api.config import ServeSettings
 from service.api.models import (
     Constraints,
     ConstraintsState,
@@ -50,11 +48,13 @@ from service.api.models import (
     TuningEvent,
 )
 from service.api.motion import StopReference, StreamReference
-from service.controllers import PaperController, PaperParams, QPController, QPLawParams
-from service.loop import CycleRecord, HoldReference, Reference, ServoLoop, TelemetrySink
-from service.safety import SafetyParams
-from service.scenario import Scenario
-from service.state import OperatingState
+from service.config import build
+from service.config.scenario import Scenario
+from service.config.serve import ServeSettings
+from service.control.controllers import PaperController, PaperParams, QPController, QPLawParams
+from service.control.loop import CycleRecord, HoldReference, Reference, TelemetrySink
+from service.control.safety import SafetyParams
+from service.control.state import OperatingState
 
 Array = NDArray[np.float64]
 log = logging.getLogger("contiq.api")
@@ -65,62 +65,6 @@ START_TOLERANCE_MM = 1e-3
 HIST_BIN_US = 1.0
 HIST_MAX_US = 50_000.0
 TRIM_EVERY = 500
-
-
-class Plant(Protocol):
-    """What the engine runs against: a link, a tracker and a wall clock, started and stopped
-    by the engine; ``true_tip_mm`` where the plant knows it (a simulator), else ``None``."""
-
-    @property
-    def link(self) -> ActuatorLink: ...
-
-    @property
-    def tracker(self) -> Tracker | None: ...
-
-    @property
-    def clock(self) -> Clock: ...
-
-    @property
-    def registration(self) -> Array | None: ...
-
-    def start(self) -> None: ...
-
-    def stop(self) -> None: ...
-
-    def true_tip_mm(self) -> Array | None: ...
-
-
-class SimPlant:
-    """The built-in simulator (drivers.sim) stepped on the wall clock by its RealtimeRunner."""
-
-    def __init__(self, sc: Scenario, params: ManipulatorParams, rate_hz: float) -> None:
-        from drivers.sim import PlantParams, RealtimeRunner, SimulatedRobot, TrackerParams
-
-        plant, tracker_params = build.plant_params(sc)
-        assert isinstance(plant, PlantParams) and isinstance(tracker_params, TrackerParams)
-        chi0 = kinematics.rest_configuration(params)
-        self.robot = SimulatedRobot(
-            params,
-            plant,
-            tracker_params,
-            seed=sc.seed,
-            initial_motors=kinematics.motors_from_chi(params, chi0),
-        )
-        self.runner = RealtimeRunner(self.robot, rate_hz)
-        self.link = self.robot.link
-        self.tracker = self.robot.tracker
-        self.clock = self.runner.clock
-        reg = getattr(self.robot.tracker, "marker_from_base_nominal", None)
-        self.registration = None if reg is None else np.asarray(reg, dtype=float)
-
-    def start(self) -> None:
-        self.runner.start()
-
-    def stop(self) -> None:
-        self.runner.stop()
-
-    def true_tip_mm(self) -> Array | None:
-        return np.asarray(self.robot.truth().tip_mm, dtype=float)
 
 
 class CommandError(Exception):
@@ -165,7 +109,6 @@ class PlannedConstraints:
     base_version: int
     params: ManipulatorParams
     position_rows: LinearRows
-    velocity_rows: LinearRows
     safety: SafetyParams
     constraints: Constraints
 
@@ -178,14 +121,6 @@ class PlannedMove:
     goal_mm: Array
     a_max_mm_s2: float
     j_max_mm_s3: float
-
-
-def velocity_rows_for(params: ManipulatorParams, reserved_speed_mm_s: float) -> LinearRows:
-    """Motor-speed rows with room left for the backlash compensator (as ServoLoop does)."""
-    speed = kinematics.motor_speed_rows(params)
-    reserve = np.zeros(6)
-    reserve[2:] = reserved_speed_mm_s
-    return LinearRows(speed.names, speed.A, speed.lower + reserve, speed.upper - reserve)
 
 
 def _percentiles(hist: NDArray[np.int64], qs: tuple[float, ...]) -> dict[str, float]:
@@ -209,30 +144,29 @@ class Engine:
         self,
         sc: Scenario,
         settings: ServeSettings,
-        plant: Plant | None = None,
+        plant: build.Plant | None = None,
         telemetry: TelemetrySink | None = None,
     ) -> None:
         self.scenario = sc
         self.settings = settings
-        self.params = build.manipulator_params(sc)
-        self.plant: Plant = plant or SimPlant(sc, self.params, settings.plant_rate_hz)
-        self.n_sides = sc.limits.n_sides
-        self.controller = build.make_controller(sc, self.params)
-        self.loop = ServoLoop(
-            self.params,
-            self.plant.link,
-            self.plant.tracker,
-            self.plant.clock,
-            self.controller,
-            dataclasses.replace(build.loop_params(sc), deadlines=True),
-            safety=build.safety_params(sc),
-            estimator=build.estimator_params(sc),
-            backlash=build.compensation_params(sc),
-            position_rows=kinematics.limit_rows(self.params, self.n_sides),
-            telemetry=telemetry,
-            paper_feedback=sc.controller.type == "paper",
-            registration=self.plant.registration,
+        # The plant is whatever the scenario says (the simulator on the wall clock, or the
+        # board and tracker of [hardware]); the loop comes from the one builder, as for
+        # ``contiq run``. A real-time plant is started now: the motion calibration, if the
+        # scenario asks for it, runs on it before the loop exists.
+        self.plant: build.Plant = plant or build.open_plant(
+            sc, realtime=True, rate_hz=settings.plant_rate_hz
         )
+        try:
+            self.plant.start()
+            built = build.build_loop(sc, self.plant, telemetry)
+        except BaseException:
+            self.plant.close()
+            raise
+        self.params = built.params
+        self.n_sides = sc.limits.n_sides
+        self.controller = built.controller
+        self.loop = built.loop
+        self.calibration = built.calibration
         self.telemetry = telemetry
         self.period_s = self.loop.loop.period_s
         centre = settings.workspace_center_mm
@@ -268,7 +202,6 @@ class Engine:
     # --- lifecycle -----------------------------------------------------------------------
 
     def start(self, timeout_s: float = 5.0) -> None:
-        self.plant.start()
         self._thread = threading.Thread(target=self._run, name="contiq-loop", daemon=True)
         self._thread.start()
         if not self._started.wait(timeout_s):
@@ -294,10 +227,7 @@ class Engine:
             self._stop.set()
             self._thread.join(timeout=stop_timeout_s)
         self._stop.set()
-        self.plant.stop()
-        for part in (self.plant.link, self.plant.tracker):
-            if part is not None:
-                part.close()
+        self.plant.close()
         for name in ("flush", "close"):
             fn = getattr(self.telemetry, name, None)
             if callable(fn):
@@ -305,6 +235,10 @@ class Engine:
 
     @property
     def alive(self) -> bool:
+        """The loop runs: its thread on the wall clock, or (a lock-step plant) the caller
+        runs each :meth:`cycle` itself."""
+        if not self.plant.realtime:
+            return self.error is None
         return self._thread is not None and self._thread.is_alive()
 
     # --- the API side ----------------------------------------------------------------------
@@ -419,12 +353,10 @@ class Engine:
             safety = dataclasses.replace(self.loop.safety, max_tracking_error_mm=track)
         except ValueError as exc:
             raise CommandError(422, str(exc)) from None
-        reserved = self.loop.compensator.params.reserved_speed_mm_s
         return PlannedConstraints(
             snap.constraints_version,
             params,
             kinematics.limit_rows(params, self.n_sides),
-            velocity_rows_for(params, reserved),
             safety,
             self._constraints_of(params, safety),
         )
@@ -487,18 +419,26 @@ class Engine:
                     self._late += 1
                     t_next = now
                 clock.sleep_until(t_next)
-                answers = self._drain()
-                rec = self.loop.run_cycle()
-                self._after_cycle()
-                self._publish(rec)
-                self._answer(answers)
-                if self.loop.stats.cycles % TRIM_EVERY == 0:
-                    self._trim_stats()
+                self.cycle()
         except BaseException as exc:  # surfaced to the API as 503, and logged
             self.error = exc
             log.exception("servo loop thread died")
             self._started.set()
             self._fail_pending(exc)
+
+    def cycle(self) -> CycleRecord:
+        """One cycle of the service: apply the queued commands, run the loop's cycle, end or
+        advance the motion, publish the snapshot, answer the commands. The loop thread calls
+        this on the wall clock; on a lock-step plant (tests, the equivalence check with
+        ``contiq run``) the caller calls it and advances the clock itself."""
+        answers = self._drain()
+        rec = self.loop.run_cycle()
+        self._after_cycle()
+        self._publish(rec)
+        self._answer(answers)
+        if self.loop.stats.cycles % TRIM_EVERY == 0:
+            self._trim_stats()
+        return rec
 
     def _fail_pending(self, exc: BaseException) -> None:
         while True:
@@ -585,6 +525,8 @@ class Engine:
         ev = self.loop.command(cmd)
         if ev.refused:
             raise CommandError(409, ev.reason)
+        if before is OperatingState.FAULT and self.loop.state.state is not OperatingState.FAULT:
+            self._reattach_after_fault()
         state = self.loop.state.state
         if cmd == "enable" or (cmd == "resume" and before is OperatingState.PAUSED):
             # Hold where the tip is now, so enabling never moves the robot.
@@ -598,6 +540,27 @@ class Engine:
         elif cmd == "home":
             self._start_home()
         return StateCommandResponse(command=cmd, state=state.value, refused=False, reason=ev.reason)
+
+    def _reattach_after_fault(self) -> None:
+        """The operator cleared a FAULT: a link that latched its fault (hardware) is opened
+        anew, and the loop restarts from the motors where they stand. A board that still
+        does not answer keeps the service in FAULT with the reason."""
+        try:
+            healthy = self.loop.link.read_state().fault is None
+        except (LinkError, OSError):
+            healthy = False
+        if healthy:
+            return
+        if not self.plant.reconnectable:
+            self.loop.state.fault("actuator link: lost and cannot be reconnected", self._now())
+            raise CommandError(409, "the actuator link is lost and cannot be reconnected")
+        try:
+            link = self.plant.reconnect_link()
+        except (LinkError, OSError) as exc:
+            self.loop.state.fault(f"actuator link: reconnect failed: {exc}", self._now())
+            raise CommandError(409, f"the board did not answer: {exc}") from None
+        self.loop.reattach(link)
+        log.info("actuator link reconnected after a fault")
 
     def _start_home(self) -> None:
         home = kinematics.tip_position_chi(self.params, kinematics.rest_configuration(self.params))
@@ -724,12 +687,7 @@ class Engine:
             )
             log.warning("constraints rejected: %s", reason)
             raise CommandError(422, reason)
-        self.loop.params = plan.params
-        self.loop.position_rows = plan.position_rows
-        self.loop.velocity_rows = plan.velocity_rows
-        # The loop judges speed violations against this vector: keep it in step.
-        self.loop._motor_speed_max = np.asarray(plan.params.motor_speed_max, dtype=float)
-        self.loop.safety = plan.safety
+        self.loop.set_limits(plan.params, plan.position_rows, plan.safety)
         self.params = plan.params
         self._constraints = plan.constraints
         self._constraints_version += 1
@@ -745,34 +703,10 @@ class Engine:
         t = self._now()
         given = upd.given()
         ctrl = self.controller
+        allowed = set(self._gains.values)
         try:
-            if isinstance(ctrl, QPController):
-                allowed = {"gain_1_s", "max_correction_mm_s", "damping", "smoothing", "task_weight"}
-                self._only(given, allowed, "qp")
-                law = dataclasses.replace(
-                    ctrl.law,
-                    gain_1_s=given.get("gain_1_s", ctrl.law.gain_1_s),
-                    max_correction_mm_s=given.get(
-                        "max_correction_mm_s", ctrl.law.max_correction_mm_s
-                    ),
-                )
-                w = ctrl.weights
-                weights = dataclasses.replace(
-                    w,
-                    damping=given.get("damping", w.damping),
-                    smoothing=given.get("smoothing", w.smoothing),
-                    task_weight=(given["task_weight"],) * 3
-                    if "task_weight" in given
-                    else w.task_weight,
-                )
-                ctrl.law, ctrl.weights = law, weights
-            elif isinstance(ctrl, PaperController):
-                allowed = {"v_lim_mm_s", "threshold_mm", "pinv_damping", "pinv_epsilon"}
-                self._only(given, allowed, "paper")
-                names = {"pinv_damping": "damping", "pinv_epsilon": "epsilon"}
-                ctrl.law = dataclasses.replace(
-                    ctrl.law, **{names.get(k, k): v for k, v in given.items()}
-                )
+            self._only(given, allowed, ctrl.name)
+            ctrl.set_gains(**given)
         except CommandError as exc:
             self._tuning.append(TuningEvent(t_s=t, what="gains", accepted=False, detail=exc.reason))
             raise

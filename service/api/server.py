@@ -33,8 +33,8 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 import kinematics
-from service.api.config import ServeSettings, resolve_token
-from service.api.engine import CommandError, Engine, Plant
+from drivers.interfaces import LinkError
+from service.api.engine import CommandError, Engine
 from service.api.models import (
     CartesianPosition,
     ConstraintsState,
@@ -52,8 +52,10 @@ from service.api.models import (
     Stats,
     TuningEvent,
 )
-from service.loop import TelemetrySink
-from service.scenario import Scenario
+from service.config import build
+from service.config.scenario import Scenario, ScenarioError
+from service.config.serve import ServeSettings, resolve_token
+from service.control.loop import TelemetrySink
 
 log = logging.getLogger("contiq.api")
 
@@ -536,7 +538,7 @@ def serve(
     sc: Scenario,
     settings: ServeSettings,
     *,
-    plant: Plant | None = None,
+    plant: build.Plant | None = None,
     telemetry: TelemetrySink | None = None,
     port_file: str | Path | None = None,
     out: Any = None,
@@ -553,7 +555,15 @@ def serve(
         log.addHandler(handler)
         log.setLevel(logging.INFO)
     sys.setswitchinterval(settings.switch_interval_s)
-    engine = Engine(sc, settings, plant, telemetry)
+    try:
+        engine = Engine(sc, settings, plant, telemetry)
+    except (LinkError, ScenarioError, OSError) as exc:
+        # The devices of [hardware] did not answer, or the calibration failed: nothing moved.
+        print(f"contiq serve: error: {exc}", file=sys.stderr)
+        close = getattr(telemetry, "close", None)
+        if callable(close):
+            close()
+        return 1
     attach = getattr(telemetry, "attach", None)
     if callable(attach):
         attach(engine.loop)  # a Rerun sink reads the loop's parameters and registration

@@ -9,7 +9,7 @@ write_report("out/sweeps/accel-gain")                          # report.md, plot
 ```
 
 ``run`` (a ``Scenario -> summary dict`` function) and ``validate`` are injectable; by default a
-point is validated with ``service.scenario.scenario_from_dict`` and run with
+point is validated with ``service.config.scenario.scenario_from_dict`` and run with
 ``service.runner.run_scenario``. docs/experiments.md has the file format and the CLI.
 """
 

@@ -29,9 +29,9 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any, Protocol
 
+from service.config.scenario import Scenario
 from service.experiments.spec import Point, Sweep, SweepError, Validator, default_validator
 from service.experiments.store import PointRecord, ResultStore
-from service.scenario import Scenario
 
 RunFn = Callable[[Scenario], dict[str, Any]]
 

@@ -40,8 +40,9 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from service.config.load import scenario_from_dict
+from service.config.scenario import Scenario, ScenarioError, apply_overrides
 from service.experiments import tomlwrite
-from service.scenario import Scenario, ScenarioError, apply_overrides, scenario_from_dict
 
 SWEEP_VERSION = 1
 DEFAULT_OBJECTIVES = ("error_mm.true.mean", "error_mm.true.max", "smoothness.cmd_jerk_rms_mm_s3")

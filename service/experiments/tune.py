@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from service.config.scenario import ScenarioError
 from service.experiments.execute import (
     Executor,
     LocalExecutor,
@@ -45,7 +46,6 @@ from service.experiments.spec import (
     default_validator,
 )
 from service.experiments.store import PointRecord
-from service.scenario import ScenarioError
 
 OPTUNA_FILE = "optuna.sqlite"
 SAMPLERS = ("tpe", "nsga2", "random")

@@ -17,8 +17,9 @@ import pytest
 
 pytest.importorskip("ndicapy")
 
+from service.config.load import load_scenario
+from service.config.scenario import ScenarioError
 from service.runner import run_scenario
-from service.scenario import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parents[2]
 

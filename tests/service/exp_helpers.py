@@ -16,7 +16,8 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
-from service.scenario import Scenario, ScenarioError, scenario_from_dict
+from service.config.load import scenario_from_dict
+from service.config.scenario import Scenario, ScenarioError
 
 CRASH_GAIN = 13.0
 KILL_GAIN = 666.0

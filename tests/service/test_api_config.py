@@ -6,8 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from service.api.config import ServeSettings, load_serve_config, resolve_token
-from service.scenario import ScenarioError
+from service.config.scenario import ScenarioError
+from service.config.serve import ServeSettings, load_serve_config, resolve_token
 
 
 @pytest.mark.parametrize(

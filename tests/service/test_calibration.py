@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 import kinematics
 from drivers.sim import PlantParams, SimulatedRobot, TrackerParams
-from service.calibration import (
+from service.control.calibration import (
     CalibrationParams,
     _interp,
     identify_hysteresis,

@@ -9,8 +9,8 @@ import kinematics
 import qp
 from kinematics import compiled as kc
 from qp import compiled as qc
-from service import compiled as sc
-from service.safety import govern, violations
+from service.control import compiled as sc
+from service.control.safety import govern, violations
 
 KERNELS = (
     kc.tip_and_jacobian_kernel,

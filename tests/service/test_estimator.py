@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from drivers.interfaces import TrackerSample
-from service.compensation import BacklashCompensationParams, BacklashCompensator
-from service.estimator import EstimatorParams, TipEstimator
+from service.control.compensation import BacklashCompensationParams, BacklashCompensator
+from service.control.estimator import EstimatorParams, TipEstimator
 
 
 def _run(est: TipEstimator, bias: np.ndarray, latency_s: float, t_end: float) -> None:

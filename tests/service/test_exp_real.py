@@ -10,8 +10,8 @@ import pytest
 pytest.importorskip("drivers.sim")
 
 from service.cli import main
+from service.config.load import load_scenario
 from service.experiments import DaskExecutor, ResultStore, load_sweep, run_sweep
-from service.scenario import load_scenario
 
 BASE = """version = 1
 name = "short"

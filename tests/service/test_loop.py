@@ -9,10 +9,10 @@ from ideal_plant import IdealRobot
 import kinematics
 import qp
 import trajectories
-from service.controllers import PaperController, PaperParams, QPController, QPLawParams
-from service.loop import LoopParams, ServoLoop
-from service.safety import SafetyParams
-from service.state import OperatingState
+from service.control.controllers import PaperController, PaperParams, QPController, QPLawParams
+from service.control.loop import LoopParams, ServoLoop
+from service.control.safety import SafetyParams
+from service.control.state import OperatingState
 
 P = kinematics.ManipulatorParams()
 
@@ -182,6 +182,12 @@ def test_sustained_overruns_fault_only_with_deadlines() -> None:
         def reset(self, chi):  # type: ignore[no-untyped-def]
             ctrl.reset(chi)
 
+        def set_limits(self, position, velocity):  # type: ignore[no-untyped-def]
+            ctrl.set_limits(position, velocity)
+
+        def set_gains(self, **values):  # type: ignore[no-untyped-def]
+            ctrl.set_gains(**values)
+
         def step(self, inp):  # type: ignore[no-untyped-def]
             import time
 
@@ -207,6 +213,12 @@ class _BrokenController:
         raise RuntimeError("bug in the control law")
 
     def reset(self, chi: np.ndarray) -> None:
+        return None
+
+    def set_limits(self, position: object, velocity: object) -> None:
+        return None
+
+    def set_gains(self, **values: float) -> None:
         return None
 
 

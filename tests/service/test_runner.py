@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from service.config.load import scenario_from_dict
 from service.runner import run_scenario
-from service.scenario import scenario_from_dict
 
 SHORT = {
     "name": "short",

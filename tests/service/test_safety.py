@@ -8,7 +8,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import kinematics as k
-from service.safety import OverrunMonitor, SafetyParams, first_non_finite, govern, violations
+from service.control.safety import (
+    OverrunMonitor,
+    SafetyParams,
+    first_non_finite,
+    govern,
+    violations,
+)
 
 P = k.ManipulatorParams()
 ROWS = k.limit_rows(P)

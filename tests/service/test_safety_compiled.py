@@ -7,7 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import kinematics
-from service.compiled import rows_hold, step_keeps_rows
+from service.control.compiled import rows_hold, step_keeps_rows
 
 PARAMS = kinematics.ManipulatorParams()
 POS = kinematics.limit_rows(PARAMS)

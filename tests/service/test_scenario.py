@@ -4,13 +4,8 @@ from pathlib import Path
 
 import pytest
 
-from service.scenario import (
-    ScenarioError,
-    apply_overrides,
-    load_scenario,
-    parse_value,
-    scenario_from_dict,
-)
+from service.config.load import load_scenario, scenario_from_dict
+from service.config.scenario import ScenarioError, apply_overrides, parse_value
 
 ROOT = Path(__file__).resolve().parents[2]
 

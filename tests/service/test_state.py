@@ -2,7 +2,7 @@
 
 import pytest
 
-from service.state import OperatingState, StateMachine
+from service.control.state import OperatingState, StateMachine
 
 
 def test_enable_pause_resume_disable() -> None:

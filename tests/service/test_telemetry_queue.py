@@ -12,9 +12,9 @@ from rerun.chunk import RrdReader
 import kinematics
 import qp
 from service import telemetry as tm
-from service.controllers import QPController, QPLawParams
-from service.loop import CycleRecord, LoopParams, ServoLoop
-from service.state import OperatingState
+from service.control.controllers import QPController, QPLawParams
+from service.control.loop import CycleRecord, LoopParams, ServoLoop
+from service.control.state import OperatingState
 from service.telemetry import RerunTelemetry, TelemetryParams
 
 P = kinematics.ManipulatorParams()

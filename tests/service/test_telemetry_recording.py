@@ -17,8 +17,8 @@ import kinematics
 import qp
 import trajectories
 from service import telemetry as tm
-from service.controllers import QPController, QPLawParams
-from service.loop import CycleRecord, LoopParams, ServoLoop
+from service.control.controllers import QPController, QPLawParams
+from service.control.loop import CycleRecord, LoopParams, ServoLoop
 from service.telemetry import RerunTelemetry, TelemetryParams
 
 P = kinematics.ManipulatorParams()
@@ -225,7 +225,8 @@ def test_off_by_default_starts_nothing_and_imports_no_rerun() -> None:
     # The runner needs the simulator (branch sim); without it the loop and CLI still count.
     runner = "service.runner, " if importlib.util.find_spec("drivers.sim") else ""
     code = (
-        f"import sys, service.cli, service.loop, {runner}service.telemetry as t, kinematics;"
+        "import sys, service.cli, service.control.loop, kinematics;"
+        f"import {runner}service.telemetry as t;"
         "assert t.open_telemetry(t.TelemetryParams(), kinematics.ManipulatorParams()) is None;"
         "assert 'rerun' not in sys.modules, 'rerun imported'"
     )

@@ -7,9 +7,9 @@ from rerun.chunk import RrdReader
 
 from service import telemetry as tm
 from service.cli import _telemetry_overrides, build_parser
+from service.config.load import scenario_from_dict
 from service.paper import case_scenario
 from service.runner import run_scenario
-from service.scenario import scenario_from_dict
 
 
 def _rows(path: Path) -> dict[str, int]:

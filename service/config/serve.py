@@ -13,11 +13,12 @@ import os
 import secrets
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
-from service.scenario import Scenario, ScenarioError, apply_overrides, scenario_from_dict
+from service.config.load import scenario_from_dict
+from service.config.scenario import Scenario, ScenarioError, apply_overrides
 
 TOKEN_ENV = "CONTIQ_TOKEN"
 MIN_TOKEN_CHARS = 16
@@ -36,8 +37,9 @@ class ServeSettings(BaseModel):
     ``servo_stale_s`` (s) after which a silent stream brings the reference to rest and
     ``servo_max_jump_mm`` (mm) the farthest a streamed target may be from the setpoint;
     ``telemetry_max_hz`` (Hz) the fastest telemetry rate a client may ask for;
-    ``plant``: "sim" (the built-in simulator); ``plant_rate_hz`` (Hz) how often the
-    simulator is stepped to the wall clock; ``move_timeout_margin_s`` (s) how far past its
+    the plant is the scenario's (the devices of its ``[hardware]`` section, else the
+    built-in simulator); ``plant_rate_hz`` (Hz) how often the simulator is stepped to the
+    wall clock; ``move_timeout_margin_s`` (s) how far past its
     planned duration a move may run before the state machine faults;
     ``switch_interval_s`` (s) the interpreter's thread switch interval (shorter than the
     servo period, so the API threads cannot hold the loop off for long)."""
@@ -61,7 +63,6 @@ class ServeSettings(BaseModel):
     servo_stale_s: float = Field(0.1, gt=0.0, le=10.0)
     servo_max_jump_mm: float = Field(30.0, gt=0.0, le=500.0)
     telemetry_max_hz: float = Field(100.0, gt=0.0, le=1000.0)
-    plant: Literal["sim"] = "sim"
     plant_rate_hz: float = Field(1000.0, ge=10.0, le=10000.0)
     move_timeout_margin_s: float = Field(10.0, gt=0.0, le=3600.0)
     switch_interval_s: float = Field(0.0005, ge=1e-5, le=0.01)

@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics import LinearRows
-from service.compiled import rows_hold, step_keeps_rows
+from service.control.compiled import rows_hold, step_keeps_rows
 
 Array = NDArray[np.float64]
 

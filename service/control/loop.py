@@ -32,17 +32,17 @@ from numpy.typing import NDArray
 import kinematics
 from drivers.interfaces import ActuatorLink, Clock, Tracker, TrackerSample
 from kinematics import LinearRows, ManipulatorParams
-from service.compensation import BacklashCompensationParams, BacklashCompensator
-from service.controllers import ControlInput, Controller, ControlOutput
-from service.estimator import EstimatorParams, TipEstimator
-from service.safety import (
+from service.control.compensation import BacklashCompensationParams, BacklashCompensator
+from service.control.controllers import ControlInput, Controller, ControlOutput
+from service.control.estimator import EstimatorParams, TipEstimator
+from service.control.safety import (
     OverrunMonitor,
     SafetyParams,
     first_non_finite,
     govern,
     violations,
 )
-from service.state import OperatingState, StateEvent, StateMachine
+from service.control.state import OperatingState, StateEvent, StateMachine
 
 Array = NDArray[np.float64]
 
@@ -172,13 +172,7 @@ class ServoLoop:
         if G.shape != (6, 6) or not np.all(np.isfinite(G)):
             raise ValueError(f"actuation_gain must be a finite 6x6 matrix, got shape {G.shape}")
         self.M = G @ kinematics.motor_matrix(params)
-        speed = kinematics.motor_speed_rows(params)
-        reserve = np.zeros(6)
-        reserve[2:] = self.compensator.params.reserved_speed_mm_s
-        # Motor-speed rows for the controller leave room for the backlash offset's slew.
-        self.velocity_rows = LinearRows(
-            speed.names, self.M, speed.lower + reserve, speed.upper - reserve
-        )
+        self.velocity_rows = self._velocity_rows(params)
         self._motor_speed_max = np.asarray(params.motor_speed_max, dtype=float)
         self.telemetry = telemetry
         self.paper_feedback = paper_feedback
@@ -207,7 +201,56 @@ class ServoLoop:
         # Per-cycle constant: the sent motors' largest step per cycle (mm or rad), just inside
         # the speed bound.
         self._speed_check = self._motor_speed_max * (1.0 - 1e-9) * loop.period_s
+        controller.set_limits(self.position_rows, self.velocity_rows)
         controller.reset(self.chi)
+
+    def _velocity_rows(self, params: ManipulatorParams) -> LinearRows:
+        """Motor-speed rows on the commanded motors (m = G M χ) for the controller, with room
+        left for the backlash offset's slew."""
+        speed = kinematics.motor_speed_rows(params)
+        reserve = np.zeros(6)
+        reserve[2:] = self.compensator.params.reserved_speed_mm_s
+        return LinearRows(speed.names, self.M, speed.lower + reserve, speed.upper - reserve)
+
+    # --- live changes (the loop's owner calls these between cycles) -----------------------
+
+    def set_limits(
+        self,
+        params: ManipulatorParams,
+        position_rows: LinearRows,
+        safety: SafetyParams | None = None,
+    ) -> None:
+        """New hard limits from the next cycle: the joint and stroke rows ``position_rows``
+        of ``params``, its motor-speed limits (the speed rows and the check of what is sent
+        follow), and optionally new ``safety`` limits. The motor map is unchanged: limits do
+        not move the robot's geometry."""
+        self.params = params
+        self.position_rows = position_rows
+        self.velocity_rows = self._velocity_rows(params)
+        self._motor_speed_max = np.asarray(params.motor_speed_max, dtype=float)
+        self._speed_check = self._motor_speed_max * (1.0 - 1e-9) * self.loop.period_s
+        if safety is not None:
+            self.safety = safety
+        self.controller.set_limits(self.position_rows, self.velocity_rows)
+
+    def set_plant_model(self, plant_hz: float) -> None:
+        """The estimator's expected tip response: its natural frequency (Hz), e.g. after
+        estimating it from the static sag."""
+        self.estimator.params = dataclasses.replace(self.estimator.params, plant_hz=plant_hz)
+
+    def reattach(self, link: ActuatorLink) -> None:
+        """Run on a new actuator link (after the operator reconnected the board following a
+        link fault); only outside motion. χ_cmd restarts from the motors where they stand
+        and the reference holds there, so nothing jumps."""
+        if self.state.motion_allowed:
+            raise RuntimeError("reattach: only while disabled, paused or faulted")
+        self.link = link
+        motors0 = np.asarray(link.read_state().positions, dtype=float)
+        self.chi = np.linalg.solve(self.M, motors0)
+        self.chi_dot = np.zeros(6)
+        self.motors_sent = motors0.copy()
+        self.set_reference(HoldReference(kinematics.tip_position_chi(self.params, self.chi)))
+        self.controller.reset(self.chi)
 
     def _warm_up(self) -> None:
         """One dry pass of the cycle's numerics (kinematics, controller, governor, violation

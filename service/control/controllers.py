@@ -7,10 +7,11 @@ Neither knows whether the feedback comes from a model, a tracker or a simulator.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,6 +60,10 @@ class Controller(Protocol):
     def step(self, inp: ControlInput) -> ControlOutput: ...
 
     def reset(self, chi: Array) -> None: ...
+
+    def set_limits(self, position: LinearRows, velocity: LinearRows) -> None: ...
+
+    def set_gains(self, **values: float) -> None: ...
 
 
 def damped_pinv(J: Array, damping: float, epsilon: float) -> Array:
@@ -135,6 +140,20 @@ class PaperController:
 
     def reset(self, chi: Array) -> None:
         self._psi = kinematics.chi_to_psi(chi)
+
+    def set_limits(self, position: LinearRows, velocity: LinearRows) -> None:
+        """The paper's law ignores the rows (the loop's governor enforces them)."""
+        return None
+
+    def set_gains(self, **values: float) -> None:
+        """Change ``v_lim_mm_s`` (mm/s), ``threshold_mm`` (mm), ``pinv_damping`` λ or
+        ``pinv_epsilon`` ε; validated as a whole (ValueError names the field)."""
+        names = {"v_lim_mm_s": "v_lim_mm_s", "threshold_mm": "threshold_mm"}
+        names |= {"pinv_damping": "damping", "pinv_epsilon": "epsilon"}
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise ValueError(f"{', '.join(unknown)}: not a gain of the paper controller")
+        self.law = dataclasses.replace(self.law, **{names[k]: v for k, v in values.items()})
 
     def _clamped_pinv(self, Js: Array, xdot: Array, dt: float, scale: Array) -> Array:
         """Eq. (11) on the columns of the coordinates free to move: a coordinate that this
@@ -237,17 +256,51 @@ class QPController:
         self.accel_max = None if accel_max is None else tuple(float(a) for a in accel_max)
         self.solver = qp.make_solver(law.solver)
         self._limits: qp.StepLimits | None = None
-        self._limits_key: tuple[int, int] = (0, 0)
+        self._limits_of: tuple[LinearRows, LinearRows] | None = None
+
+    def set_limits(self, position: LinearRows, velocity: LinearRows) -> None:
+        """The hard rows of the next cycles (the loop calls this at a cycle boundary when
+        the limits change): validation and layout are done here, not per cycle."""
+        self._limits = qp.StepLimits(
+            position=_rows(position), velocity=_rows(velocity), accel_max=self.accel_max
+        )
+        # The rows themselves are kept (not their id()), so a new set is never mistaken
+        # for a freed one whose address it happens to reuse.
+        self._limits_of = (position, velocity)
 
     def _step_limits(self, position: LinearRows, velocity: LinearRows) -> qp.StepLimits:
-        # Built once per set of rows: validation and layout are not per-cycle work.
-        key = (id(position), id(velocity))
-        if self._limits is None or key != self._limits_key:
-            self._limits = qp.StepLimits(
-                position=_rows(position), velocity=_rows(velocity), accel_max=self.accel_max
-            )
-            self._limits_key = key
+        held = self._limits_of
+        if (
+            self._limits is None
+            or held is None
+            or held[0] is not position
+            or held[1] is not velocity
+        ):
+            self.set_limits(position, velocity)
+        assert self._limits is not None
         return self._limits
+
+    def set_gains(self, **values: float) -> None:
+        """Change the law's ``gain_1_s`` (1/s), ``max_correction_mm_s`` (mm/s), the lead
+        terms ``lead_s`` (s) and ``lead2_s2`` (s²), or the cost's ``damping``,
+        ``smoothing`` and ``task_weight``; validated as a whole (ValueError names the
+        field), applied from the next step."""
+        law_keys = {"gain_1_s", "max_correction_mm_s", "lead_s", "lead2_s2"}
+        weight_keys = {"damping", "smoothing", "task_weight"}
+        unknown = sorted(set(values) - law_keys - weight_keys)
+        if unknown:
+            raise ValueError(f"{', '.join(unknown)}: not a gain of the qp controller")
+        law_values: dict[str, Any] = {k: v for k, v in values.items() if k in law_keys}
+        w: dict[str, Any] = {k: v for k, v in values.items() if k in weight_keys}
+        if "task_weight" in w:
+            w["task_weight"] = (float(w["task_weight"]),) * 3
+        law = dataclasses.replace(self.law, **law_values)
+        weights = dataclasses.replace(self.weights, **w)
+        self.law, self.weights = law, weights
+
+    def set_law(self, **values: float) -> None:
+        """Alias of :meth:`set_gains` for the law's terms (the lead after identification)."""
+        self.set_gains(**values)
 
     def reset(self, chi: Array) -> None:
         return None

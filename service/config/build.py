@@ -1,11 +1,19 @@
-"""Turn a validated Scenario into running parts: parameters, plant, reference, controller."""
+"""The one builder: a validated Scenario becomes running parts (docs/architecture.md).
+
+:func:`open_plant` gives what the loop runs against (the simulator in lock-step or on the
+wall clock, or the motor board and the tracker of ``[hardware]``), :func:`build_loop` the
+loop on it: controller, estimator, compensation and its calibration, safety, telemetry.
+Every front end (``contiq run``, ``paper``, sweeps, hardware runs, ``contiq serve``) builds
+its loop here and nowhere else."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from pydantic import ValidationError
@@ -13,14 +21,33 @@ from pydantic import ValidationError
 import kinematics
 import qp
 import trajectories
-from drivers.sim import PlantParams, TrackerParams
+from drivers.board import BoardLink, BoardLinkParams, parse_udp_address
+from drivers.clock import WallClock
+from drivers.emulate import HardwareEmulator, board_params_for
+from drivers.interfaces import ActuatorLink, Clock, LinkError, Tracker
+from drivers.ndi import NdiTracker, NdiTrackerParams, parse_ndi_address
+from drivers.sim import (
+    ActuationCompensation,
+    PlantParams,
+    RealtimeRunner,
+    SimulatedRobot,
+    TrackerParams,
+    registration_matrix,
+)
 from kinematics import ManipulatorParams
-from service.compensation import BacklashCompensationParams
-from service.controllers import Controller, PaperController, PaperParams, QPController, QPLawParams
-from service.estimator import EstimatorParams
-from service.loop import LoopParams, Reference
-from service.safety import SafetyParams
-from service.scenario import Scenario, ScenarioError
+from service.config.scenario import Scenario, ScenarioError
+from service.control.calibration import CalibrationParams, calibrated_widths
+from service.control.compensation import BacklashCompensationParams
+from service.control.controllers import (
+    Controller,
+    PaperController,
+    PaperParams,
+    QPController,
+    QPLawParams,
+)
+from service.control.estimator import EstimatorParams
+from service.control.loop import LoopParams, Reference, ServoLoop, TelemetrySink
+from service.control.safety import SafetyParams
 
 # 1 rad of bending moves the tip by about this much (mm): the exchange rate between feed and
 # bending in the QP's regularisers.
@@ -146,8 +173,6 @@ def actuation_gain(sc: Scenario, params: ManipulatorParams) -> np.ndarray | None
     """The 6×6 motor-command compensation G (m = G M χ), or None when disabled."""
     if not sc.compensation.elongation:
         return None
-    from drivers.sim import ActuationCompensation
-
     comp = ActuationCompensation(params)
     G = np.eye(6)
     G[2:6, 2:6] = comp.slider_gain
@@ -270,10 +295,6 @@ class HardwareConfig:
 
 def hardware_config(sc: Scenario) -> HardwareConfig:
     """Check the [hardware] section (addresses, ROM file, registration)."""
-    from drivers.board import parse_udp_address
-    from drivers.ndi import parse_ndi_address
-    from drivers.sim import registration_matrix
-
     hw = sc.hardware
     if hw is None:
         raise ScenarioError("hardware: section missing")
@@ -316,11 +337,9 @@ def hardware_config(sc: Scenario) -> HardwareConfig:
     )
 
 
-def simulated_robot(sc: Scenario) -> tuple[ManipulatorParams, Any, np.ndarray]:
+def simulated_robot(sc: Scenario) -> tuple[ManipulatorParams, SimulatedRobot, np.ndarray]:
     """The scenario's nominal parameters, its simulated robot (seeded) and the start pose χ0
-    (straight at the home feed), shared by ``contiq run`` and ``contiq emulate``."""
-    from drivers.sim import SimulatedRobot
-
+    (straight at the home feed), shared by ``contiq run``, ``serve`` and ``emulate``."""
     params = manipulator_params(sc)
     plant, tracker_params = plant_params(sc)
     chi0 = kinematics.rest_configuration(params)
@@ -332,3 +351,233 @@ def simulated_robot(sc: Scenario) -> tuple[ManipulatorParams, Any, np.ndarray]:
         initial_motors=kinematics.motors_from_chi(params, chi0),
     )
     return params, robot, chi0
+
+
+PlantKind = Literal["sim", "hardware"]
+
+
+class Plant:
+    """What a loop runs against: a link, a tracker (None open loop on hardware without one)
+    and a clock, with the registration marker ← base the controller assumes.
+
+    ``robot`` is the simulator (its truth and its timed faults) or None on hardware;
+    ``runner`` steps the simulator to the wall clock when the plant is real-time. Build one
+    with :func:`open_plant`; :meth:`start` before the first cycle on the wall clock,
+    :meth:`close` at the end (idempotent)."""
+
+    def __init__(
+        self,
+        kind: PlantKind,
+        link: ActuatorLink,
+        tracker: Tracker | None,
+        clock: Clock,
+        registration: np.ndarray,
+        *,
+        robot: SimulatedRobot | None = None,
+        runner: RealtimeRunner | None = None,
+        hardware: HardwareConfig | None = None,
+        period_s: float = 0.002,
+    ) -> None:
+        self.kind: PlantKind = kind
+        self.link = link
+        self.tracker = tracker
+        self.clock = clock
+        self.registration = np.asarray(registration, dtype=float)
+        self.robot = robot
+        self.runner = runner
+        self.hardware = hardware
+        self.period_s = period_s
+        self._started = False
+        self._closed = False
+
+    @property
+    def realtime(self) -> bool:
+        """True on the wall clock (hardware, or the simulator stepped by its runner)."""
+        return self.kind == "hardware" or self.runner is not None
+
+    def start(self) -> None:
+        if self.runner is not None and not self._started:
+            self.runner.start()
+        self._started = True
+
+    def stop(self) -> None:
+        if self.runner is not None and self._started:
+            self.runner.stop()
+        self._started = False
+
+    def close(self) -> None:
+        """Stop the simulator's runner and close the link and the tracker."""
+        if self._closed:
+            return
+        self._closed = True
+        self.stop()
+        self.link.close()
+        if self.tracker is not None and self.tracker is not self.link:
+            close = getattr(self.tracker, "close", None)
+            if callable(close):
+                close()
+
+    def true_tip_mm(self) -> np.ndarray | None:
+        """The simulator's true tip (mm), None on hardware."""
+        if self.robot is None:
+            return None
+        return np.asarray(self.robot.truth().tip_mm, dtype=float)
+
+    @property
+    def reconnectable(self) -> bool:
+        """The link can be opened anew (hardware): after a latched link fault, the
+        operator's explicit command reconnects instead of reusing the dead link."""
+        return self.hardware is not None
+
+    def reconnect_link(self) -> ActuatorLink:
+        """A new link to the board of ``[hardware]`` (handshake; raises LinkError when the
+        board does not answer); the old link is closed. Hardware only."""
+        if self.hardware is None:
+            raise LinkError("the simulator's link cannot be reconnected")
+        link = _board_link(self.hardware, self.clock, self.period_s)
+        self.link.close()
+        self.link = link
+        return link
+
+
+def _board_link(cfg: HardwareConfig, clock: Clock, period_s: float) -> BoardLink:
+    return BoardLink(
+        *cfg.board,
+        clock,
+        BoardLinkParams(
+            period_s=period_s,
+            timeout_s=max(cfg.link_timeout_s, 3.0 * period_s),
+            connect_timeout_s=cfg.connect_timeout_s,
+        ),
+    )
+
+
+def open_drivers(sc: Scenario, clock: WallClock) -> Plant:
+    """Connect to the board (handshake + reset) and start the tracker (wait for frames)."""
+    cfg = hardware_config(sc)
+    period_s = sc.controller.period_ms * 1e-3
+    link = _board_link(cfg, clock, period_s)
+    tracker: NdiTracker | None = None
+    if cfg.tracker is not None:
+        if cfg.rom is None:
+            raise ScenarioError("hardware.rom: required with a tracker")
+        tracker = NdiTracker(
+            *cfg.tracker,
+            clock,
+            NdiTrackerParams(rom_path=cfg.rom, latency_s=cfg.tracker_latency_s),
+        )
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < cfg.connect_timeout_s and tracker.latest() is None:
+            time.sleep(0.01)
+        if tracker.latest() is None:
+            err = tracker.last_error or "no frames"
+            tracker.close()
+            link.close()
+            host, port = cfg.tracker
+            raise LinkError(f"tracker at ndi://{host}:{port} not tracking: {err}")
+    return Plant(
+        "hardware", link, tracker, clock, cfg.registration, hardware=cfg, period_s=period_s
+    )
+
+
+def open_plant(sc: Scenario, *, realtime: bool = False, rate_hz: float = 1000.0) -> Plant:
+    """The plant of ``sc``: the devices of ``[hardware]`` (always on the wall clock), else
+    the simulator, in lock-step (``realtime`` False: the clock advances when the loop
+    sleeps) or stepped to the wall clock at ``rate_hz`` (Hz) by a RealtimeRunner."""
+    period_s = sc.controller.period_ms * 1e-3
+    if sc.hardware is not None:
+        return open_drivers(sc, WallClock())
+    _, robot, _ = simulated_robot(sc)
+    registration = robot.tracker.marker_from_base_nominal
+    if not realtime:
+        return Plant(
+            "sim",
+            robot.link,
+            robot.tracker,
+            robot.clock,
+            registration,
+            robot=robot,
+            period_s=period_s,
+        )
+    runner = RealtimeRunner(robot, rate_hz)
+    return Plant(
+        "sim",
+        robot.link,
+        robot.tracker,
+        runner.clock,
+        registration,
+        robot=robot,
+        runner=runner,
+        period_s=period_s,
+    )
+
+
+@dataclass
+class BuiltLoop:
+    """A loop ready to run: the loop, its controller and what its start-up measured
+    (the motion calibration's report, or None)."""
+
+    loop: ServoLoop
+    controller: Controller
+    params: ManipulatorParams
+    calibration: dict[str, Any] | None
+
+
+#: The motion calibration's command period (s), never slower than the loop's.
+CALIBRATION_PERIOD_S = 0.002
+
+
+def build_loop(
+    sc: Scenario,
+    plant: Plant,
+    telemetry: TelemetrySink | None = None,
+) -> BuiltLoop:
+    """The servo loop of ``sc`` on ``plant``. When ``compensation.identify`` is set the
+    paper's motion calibration runs first, on this plant with its tracker (start the plant
+    first on the wall clock). Deadline overruns can fault on the wall clock only."""
+    params = manipulator_params(sc)
+    lp = loop_params(sc)
+    loop_p = dataclasses.replace(lp, deadlines=plant.realtime)
+    backlash = compensation_params(sc)
+    calibration: dict[str, Any] | None = None
+    if sc.compensation.identify:
+        if plant.tracker is None:
+            raise ScenarioError("compensation.identify needs a tracker")
+        widths, calibration = calibrated_widths(
+            plant.link,
+            plant.tracker,
+            plant.clock,
+            np.asarray(plant.link.read_state().positions, dtype=np.float64),
+            sc.compensation.identify_fraction,
+            np.asarray(np.linalg.inv(plant.registration), dtype=np.float64),
+            CalibrationParams(period_s=min(lp.period_s, CALIBRATION_PERIOD_S)),
+        )
+        backlash = dataclasses.replace(backlash, widths_mm=widths)
+    controller = make_controller(sc, params)
+    loop = ServoLoop(
+        params,
+        plant.link,
+        plant.tracker,
+        plant.clock,
+        controller,
+        loop_p,
+        safety=safety_params(sc),
+        estimator=estimator_params(sc),
+        backlash=backlash,
+        position_rows=kinematics.limit_rows(params, sc.limits.n_sides),
+        telemetry=telemetry,
+        paper_feedback=sc.controller.type == "paper",
+        registration=plant.registration,
+        actuation_gain=actuation_gain(sc, params),
+    )
+    return BuiltLoop(loop, controller, params, calibration)
+
+
+def build_emulator(
+    sc: Scenario, host: str = "127.0.0.1", board_port: int = 0, vega_port: int = 8765
+) -> Any:
+    """The simulated robot of ``sc`` (same seed, plant, tracker model and start pose as
+    ``contiq run``) on the wall clock, served as a motor board and a Polaris Vega."""
+    params, robot, _ = simulated_robot(sc)
+    runner = RealtimeRunner(robot, rate_hz=500.0)
+    return HardwareEmulator(robot, runner, board_params_for(params), host, board_port, vega_port)

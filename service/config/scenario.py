@@ -14,7 +14,7 @@ settle_s = 1.0              # run this long after the trajectory ends (s)
 [trajectory]                # kind = "cube" | "waypoints" | "point", limits in mm/s, mm/s², mm/s³
 [plant]                     # drivers.sim.PlantParams fields (load_g, backlash, errors, ...)
 [tracker]                   # drivers.sim.TrackerParams fields (latency, noise, dropouts, ...)
-[safety]                    # service.safety.SafetyParams fields
+[safety]                    # service.control.safety.SafetyParams fields
 [[faults]]                  # timed events: t_s, kind, value / duration_s
 [telemetry]                 # rrd = "run.rrd", spawn = false, serve = false
 [hardware]                  # board = "udp://HOST:PORT", tracker = "ndi://HOST:PORT", rom
@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import math
 import tomllib
-from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -122,7 +121,7 @@ class CompensationSection(_Section):
     (drivers.sim.ActuationCompensation; nominal parameters only, so it is approximate on
     the true robot); ``backlash_mm`` the estimated play per bending slider (mm; 0
     disables), ``rate_mm_s`` how fast its offset may slew (mm/s); ``identify``: measure
-    each slider's hysteresis with the tracker before the run (service.calibration) and
+    each slider's hysteresis with the tracker before the run (service.control.calibration) and
     compensate ``identify_fraction`` of it instead of ``backlash_mm``."""
 
     elongation: bool = True
@@ -152,7 +151,7 @@ class TrajectorySection(_Section):
 
 
 class SafetySection(_Section):
-    """See service.safety.SafetyParams: ``stale_hold_ms``, ``stale_fault_ms`` (ms),
+    """See service.control.safety.SafetyParams: ``stale_hold_ms``, ``stale_fault_ms`` (ms),
     ``stale_action`` ("pause" | "fault"), ``max_tracking_error_mm`` (mm), overrun window."""
 
     stale_hold_ms: float = Field(50.0, gt=0.0)
@@ -242,7 +241,7 @@ class Scenario(_Section):
         return v
 
 
-def _format_validation(exc: ValidationError, source: str) -> ScenarioError:
+def format_validation(exc: ValidationError, source: str) -> ScenarioError:
     lines = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
@@ -278,28 +277,3 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
             node = nxt
         node[keys[-1]] = parse_value(raw.strip())
     return out
-
-
-def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
-    """Validate raw data; errors name every bad field with its dotted path."""
-    try:
-        sc = Scenario.model_validate(data)
-    except ValidationError as exc:
-        raise _format_validation(exc, source) from None
-    # Validate the sections owned by other packages now, so a bad field fails before a run.
-    from service.build import check_sections
-
-    check_sections(sc, source)
-    return sc
-
-
-def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
-    """Read, override and validate a scenario file."""
-    p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ScenarioError(f"{p}: no such scenario file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
-    return scenario_from_dict(apply_overrides(data, overrides or []), str(p))

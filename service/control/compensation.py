@@ -32,7 +32,7 @@ BENDING_MOTORS = (2, 3, 4, 5)
 @dataclass(frozen=True)
 class BacklashCompensationParams:
     """``width_mm`` estimated play per bending slider (mm, 0 disables), or ``widths_mm``
-    one per slider (e.g. from service.calibration);
+    one per slider (e.g. from service.control.calibration);
     ``deadband_mm_s`` slider speed below which the direction is kept (mm/s);
     ``rate_mm_s`` the fastest the offset may change (mm/s)."""
 

@@ -1,0 +1,37 @@
+"""Loading a scenario: read the TOML, apply ``--set`` overrides, validate the schema and
+then every section the builder turns into parameter objects, so that a bad value fails at
+load time with its dotted path (before anything is built or moved)."""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from service.config.build import check_sections
+from service.config.scenario import Scenario, ScenarioError, apply_overrides, format_validation
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
+    """Validate raw data; errors name every bad field with its dotted path."""
+    try:
+        sc = Scenario.model_validate(data)
+    except ValidationError as exc:
+        raise format_validation(exc, source) from None
+    # Validate the sections owned by other packages now, so a bad field fails before a run.
+    check_sections(sc, source)
+    return sc
+
+
+def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
+    """Read, override and validate a scenario file."""
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ScenarioError(f"{p}: no such scenario file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    return scenario_from_dict(apply_overrides(data, overrides or []), str(p))
