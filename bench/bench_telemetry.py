@@ -33,13 +33,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 import kinematics
-import qp
 import trajectories
 from drivers.clock import WallClock
 from drivers.interfaces import MotorState, TrackerSample
-from service.control.controllers import QPController, QPLawParams
+from service.config import build
+from service.control.controllers import QPController
 from service.control.loop import CycleRecord, LoopParams, ServoLoop
 from service.telemetry import RerunTelemetry, TelemetryParams
+
+D = build.default_parameters()
+PARTS = {"safety": D.safety, "estimator": D.estimator, "backlash": D.backlash}
 
 Array = NDArray[np.float64]
 PERIOD_S = 0.002
@@ -88,8 +91,8 @@ def run(
     params = kinematics.ManipulatorParams()
     clock = WallClock()
     plant = IdealPlant(params, clock)
-    ctrl = QPController(params, QPLawParams(), qp.Weights(damping=1e-4, smoothing=1e-3))
-    loop = ServoLoop(params, plant, plant, clock, ctrl, LoopParams(period_s=PERIOD_S))
+    ctrl = QPController(params, D.qp_law, D.weights)
+    loop = ServoLoop(params, plant, plant, clock, ctrl, LoopParams(PERIOD_S, "closed"), **PARTS)
     tmp = tempfile.TemporaryDirectory()
     tel = RerunTelemetry(
         dataclasses.replace(tel_params, rrd_path=str(Path(tmp.name) / "bench.rrd")), params

@@ -169,6 +169,43 @@ def compensation_params(sc: Scenario) -> BacklashCompensationParams:
     return BacklashCompensationParams(width_mm=c.backlash_mm, rate_mm_s=c.rate_mm_s)
 
 
+@dataclass(frozen=True)
+class DefaultParameters:
+    """The library's parameter objects as the scenario schema's defaults make them (for
+    code that builds parts by hand: tests, benchmarks, notebooks); the schema is the one
+    place a default lives, so these are never restated."""
+
+    manipulator: ManipulatorParams
+    loop: LoopParams
+    safety: SafetyParams
+    estimator: EstimatorParams
+    backlash: BacklashCompensationParams
+    qp_law: QPLawParams
+    paper_law: PaperParams
+    weights: qp.Weights
+
+
+def default_parameters() -> DefaultParameters:
+    """:class:`DefaultParameters` of an empty scenario (``Scenario()``)."""
+    sc = Scenario()
+    qp_law = controller_law(sc)
+    paper_law = controller_law(
+        sc.model_copy(update={"controller": sc.controller.model_copy(update={"type": "paper"})})
+    )
+    assert isinstance(qp_law, QPLawParams) and isinstance(paper_law, PaperParams)
+    params = manipulator_params(sc)
+    return DefaultParameters(
+        manipulator=params,
+        loop=loop_params(sc),
+        safety=safety_params(sc),
+        estimator=estimator_params(sc),
+        backlash=compensation_params(sc),
+        qp_law=qp_law,
+        paper_law=paper_law,
+        weights=qp_weights(sc, params),
+    )
+
+
 def actuation_gain(sc: Scenario, params: ManipulatorParams) -> np.ndarray | None:
     """The 6×6 motor-command compensation G (m = G M χ), or None when disabled."""
     if not sc.compensation.elongation:
@@ -225,12 +262,17 @@ def make_controller(sc: Scenario, params: ManipulatorParams) -> Controller:
     law = controller_law(sc)
     if isinstance(law, PaperParams):
         return PaperController(params, law)
+    return QPController(params, law, qp_weights(sc, params), accel_limits(sc))
+
+
+def qp_weights(sc: Scenario, params: ManipulatorParams) -> qp.Weights:
+    """The QP's cost weights of [controller]."""
     c = sc.controller
     # The regularisers weigh a millimetre of feed like 1/FEED_LENGTH_MM radians of bending
     # (about the same tip motion), and centering pulls φ and the bending toward straight
     # while leaving the feed free.
     feed = (1.0 / FEED_LENGTH_MM) ** 2
-    weights = qp.Weights(
+    return qp.Weights(
         task_weight=(c.task_weight,) * 3,
         damping=c.damping,
         smoothing=c.smoothing,
@@ -240,7 +282,6 @@ def make_controller(sc: Scenario, params: ManipulatorParams) -> Controller:
         scale=(1.0, feed, 1.0, 1.0, 1.0, 1.0),
         centering_scale=(1.0, 0.0, 1.0, 1.0, 1.0, 1.0),
     )
-    return QPController(params, law, weights, accel_limits(sc))
 
 
 def make_reference(sc: Scenario, params: ManipulatorParams, start_mm: np.ndarray) -> Reference:
@@ -549,8 +590,8 @@ def build_loop(
             plant.clock,
             np.asarray(plant.link.read_state().positions, dtype=np.float64),
             sc.compensation.identify_fraction,
-            np.asarray(np.linalg.inv(plant.registration), dtype=np.float64),
             CalibrationParams(period_s=min(lp.period_s, CALIBRATION_PERIOD_S)),
+            np.asarray(np.linalg.inv(plant.registration), dtype=np.float64),
         )
         backlash = dataclasses.replace(backlash, widths_mm=widths)
     controller = make_controller(sc, params)

@@ -10,7 +10,7 @@ command has travelled the hysteresis width w:
     w ≈ |c_rev − c_onset| − δ/g
 
 with c_rev the command at the reversal, c_onset the first command at which the tip has
-moved back by δ along its direction of motion (δ = ``threshold_mm``, a few tracker noise
+moved back by δ along its direction of motion (δ = ``moved_mm``, a few tracker noise
 levels), and g the tip's gain in mm per mm of slider, fitted on the strokes. The two
 reversals are averaged. The tip samples are aligned with the commands at their
 acquisition time, so the tracker's latency does not bias w.
@@ -34,15 +34,16 @@ BENDING = (2, 3, 4, 5)
 @dataclass(frozen=True)
 class CalibrationParams:
     """``amplitude_mm`` A of the triangle (mm of slider); ``speed_mm_s`` its slope (mm/s);
-    ``threshold_mm`` δ, tip motion that counts as moving (mm); ``period_s`` command period."""
+    ``moved_mm`` δ, tip motion that counts as moving (mm); ``period_s`` command period
+    (s; the builder's, from the loop's period)."""
 
+    period_s: float
     amplitude_mm: float = 0.5
     speed_mm_s: float = 0.5
-    threshold_mm: float = 0.3
-    period_s: float = 0.002
+    moved_mm: float = 0.3
 
     def __post_init__(self) -> None:
-        for name in ("amplitude_mm", "speed_mm_s", "threshold_mm", "period_s"):
+        for name in ("amplitude_mm", "speed_mm_s", "moved_mm", "period_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"calibration.{name} must be a finite number > 0, got {v!r}")
@@ -128,7 +129,7 @@ def identify_hysteresis(
     tracker: Tracker,
     clock: Clock,
     motors0: Array,
-    params: CalibrationParams | None = None,
+    params: CalibrationParams,
     base_from_marker: Array | None = None,
 ) -> HysteresisResult:
     """Run the triangle on each bending slider about ``motors0`` and measure its width.
@@ -136,7 +137,7 @@ def identify_hysteresis(
     The motors are back at ``motors0`` when this returns. ``base_from_marker`` (4×4) maps
     tracker positions to the manipulator base (identity by default).
     """
-    prm = params or CalibrationParams()
+    prm = params
     T = prm.amplitude_mm / prm.speed_mm_s
     Tb = np.eye(4) if base_from_marker is None else np.asarray(base_from_marker, dtype=float)
     widths, gains, counts = [], [], []
@@ -167,7 +168,7 @@ def identify_hysteresis(
             p = Tb[:3, :3] @ np.asarray(s.position_mm, dtype=float) + Tb[:3, 3]
             cmd_at.append(_interp(s.timestamp_s, hist_t, hist_c))
             tips.append(p)
-        w, g = width_from_stroke(np.asarray(cmd_at), np.asarray(tips), prm.threshold_mm)
+        w, g = width_from_stroke(np.asarray(cmd_at), np.asarray(tips), prm.moved_mm)
         widths.append(w)
         gains.append(g)
         counts.append(len(tips))
@@ -185,8 +186,8 @@ def calibrated_widths(
     clock: Clock,
     motors0: Array,
     fraction: float,
+    params: CalibrationParams,
     base_from_marker: Array | None = None,
-    params: CalibrationParams | None = None,
 ) -> tuple[tuple[float, float, float, float], dict[str, list[float]]]:
     """Identify the hysteresis and return the widths to compensate (``fraction`` of each;
     0 where it could not be measured) with a summary for the run report."""

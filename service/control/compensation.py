@@ -34,11 +34,12 @@ class BacklashCompensationParams:
     """``width_mm`` estimated play per bending slider (mm, 0 disables), or ``widths_mm``
     one per slider (e.g. from service.control.calibration);
     ``deadband_mm_s`` slider speed below which the direction is kept (mm/s);
-    ``rate_mm_s`` the fastest the offset may change (mm/s)."""
+    ``rate_mm_s`` the fastest the offset may change (mm/s). ``width_mm`` and ``rate_mm_s``
+    come from the scenario ([compensation]; no default here)."""
 
-    width_mm: float = 0.0
+    width_mm: float
+    rate_mm_s: float
     deadband_mm_s: float = 0.02
-    rate_mm_s: float = 1.0
     widths_mm: tuple[float, float, float, float] | None = None
 
     def __post_init__(self) -> None:

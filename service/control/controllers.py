@@ -221,11 +221,11 @@ class QPLawParams:
     T1 = τ + 2ζ/ω_n, T2 = 2ζτ/ω_n + 1/ω_n². So the real tip, which lags the commands by
     about T1, arrives on the reference on time (docs/control.md)."""
 
-    gain_1_s: float = 12.0
-    max_correction_mm_s: float = 20.0
-    solver: str = qp.DEFAULT_SOLVER
-    lead_s: float = 0.0
-    lead2_s2: float = 0.0
+    gain_1_s: float
+    max_correction_mm_s: float
+    solver: str
+    lead_s: float
+    lead2_s2: float
 
     def __post_init__(self) -> None:
         for name in ("gain_1_s", "max_correction_mm_s"):

@@ -47,15 +47,19 @@ Array = NDArray[np.float64]
 class EstimatorParams:
     """``cutoff_hz`` f_c of the correction filter; ``gate_mm`` outlier gate on the
     innovation; ``gate_reset_after`` consecutive rejections that force a re-sync;
-    ``history_s`` how far back model positions are kept (must exceed the latency)."""
+    ``history_s`` how far back model positions are kept (must exceed the latency);
+    ``plant_hz``, ``plant_damping``, ``actuator_tau_s`` the expected tip response.
 
-    cutoff_hz: float = 8.0
-    gate_mm: float = 3.0
-    gate_reset_after: int = 6
+    The fields the scenario sets have no default here: the schema ([estimator]) is the one
+    place they live. ``history_s`` is the estimator's own constant."""
+
+    cutoff_hz: float
+    gate_mm: float
+    gate_reset_after: int
+    plant_hz: float
+    plant_damping: float
+    actuator_tau_s: float
     history_s: float = 0.25
-    plant_hz: float = 0.0
-    plant_damping: float = 0.15
-    actuator_tau_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("cutoff_hz", "gate_mm", "history_s", "plant_damping"):
@@ -74,7 +78,7 @@ class EstimatorParams:
 
 @dataclass
 class TipEstimator:
-    params: EstimatorParams = field(default_factory=EstimatorParams)
+    params: EstimatorParams
     correction_mm: Array = field(default_factory=lambda: np.zeros(3))
     samples_used: int = 0
     outliers: int = 0

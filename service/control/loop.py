@@ -106,8 +106,8 @@ class LoopParams:
     simulation they are counted only, since the compute time of a shared machine says
     nothing of the simulated robot)."""
 
-    period_s: float = 0.002
-    feedback: str = "closed"
+    period_s: float
+    feedback: str
     deadlines: bool = False
 
     def __post_init__(self) -> None:
@@ -146,9 +146,9 @@ class ServoLoop:
         controller: Controller,
         loop: LoopParams,
         *,
-        safety: SafetyParams | None = None,
-        estimator: EstimatorParams | None = None,
-        backlash: BacklashCompensationParams | None = None,
+        safety: SafetyParams,
+        estimator: EstimatorParams,
+        backlash: BacklashCompensationParams,
         position_rows: LinearRows | None = None,
         telemetry: TelemetrySink | None = None,
         paper_feedback: bool = False,
@@ -162,9 +162,9 @@ class ServoLoop:
         self.clock = clock
         self.controller = controller
         self.loop = loop
-        self.safety = safety or SafetyParams()
-        self.estimator = TipEstimator(estimator or EstimatorParams())
-        self.compensator = BacklashCompensator(backlash or BacklashCompensationParams())
+        self.safety = safety
+        self.estimator = TipEstimator(estimator)
+        self.compensator = BacklashCompensator(backlash)
         self.position_rows = position_rows or kinematics.limit_rows(params, n_sides)
         # Motors m = G M χ: G is the (linear) actuation compensation of a calibrated
         # controller (identity without one); the speed rows act on the commanded motors.

@@ -176,14 +176,16 @@ class SafetyParams:
     ("pause" or "fault"); ``max_tracking_error_mm``: ‖p_d − p̂‖ above this → FAULT;
     ``overrun_window``/``overrun_fault_count``: that many overruns within the last
     ``overrun_window`` cycles → FAULT (only where deadlines are real: the wall clock).
-    """
 
-    stale_hold_s: float = 0.05
-    stale_fault_s: float = 0.5
-    stale_action: str = "pause"
-    max_tracking_error_mm: float = 15.0
-    overrun_window: int = 50
-    overrun_fault_count: int = 10
+    No field has a default here: the scenario schema ([safety]) is the one place they live
+    (service.config.build.default_parameters() gives them as objects)."""
+
+    stale_hold_s: float
+    stale_fault_s: float
+    stale_action: str
+    max_tracking_error_mm: float
+    overrun_window: int
+    overrun_fault_count: int
 
     def __post_init__(self) -> None:
         if not 0.0 < self.stale_hold_s < self.stale_fault_s:

@@ -128,8 +128,10 @@ def test_serve_drives_the_hardware_faults_on_link_loss_and_recovers_on_command(
     port_file = tmp_path / "port.json"
     env = dict(os.environ, CONTIQ_TOKEN=TOKEN)
     server = subprocess.Popen(
-        [sys.executable, "-m", "service.cli", "serve", str(cfg), "--port", "0"]
-        + ["--port-file", str(port_file)],
+        [
+            *(sys.executable, "-m", "service.cli", "serve", str(cfg)),
+            *("--port", "0", "--port-file", str(port_file)),
+        ],
         cwd=ROOT,
         env=env,
         stdout=subprocess.PIPE,

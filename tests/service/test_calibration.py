@@ -47,7 +47,9 @@ def test_identifies_the_simulated_hysteresis() -> None:
     m0 = kinematics.motors_from_chi(p, kinematics.rest_configuration(p))
     plant = PlantParams()
     robot = SimulatedRobot(p, plant, TrackerParams(), seed=1, initial_motors=m0)
-    res = identify_hysteresis(robot.link, robot.tracker, robot.clock, m0, CalibrationParams())
+    res = identify_hysteresis(
+        robot.link, robot.tracker, robot.clock, m0, CalibrationParams(period_s=0.002)
+    )
     true_play = np.asarray(robot.describe()["backlash_mm"])
     total = true_play + plant.friction_band_mm
     w = np.asarray(res.widths_mm)
@@ -57,7 +59,7 @@ def test_identifies_the_simulated_hysteresis() -> None:
     # It tells the sliders apart: its ordering follows the true widths.
     assert np.corrcoef(w, total)[0, 1] > 0.8
     with pytest.raises(ValueError, match="amplitude_mm"):
-        CalibrationParams(amplitude_mm=0.0)
+        CalibrationParams(period_s=0.002, amplitude_mm=0.0)
 
 
 @settings(max_examples=100, deadline=None)

@@ -1,13 +1,20 @@
 """Latency-aligned correction of the model by tracker samples."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 from drivers.interfaces import TrackerSample
+from service.config import build
 from service.control.compensation import BacklashCompensationParams, BacklashCompensator
-from service.control.estimator import EstimatorParams, TipEstimator
+from service.control.estimator import TipEstimator
+
+D = build.default_parameters()
+# The estimator compared with the model itself (no expected tip response): what these tests
+# check is the alignment in time and the gating, not the response model.
+BASE = dataclasses.replace(D.estimator, plant_hz=0.0, actuator_tau_s=0.0)
 
 
 def _run(est: TipEstimator, bias: np.ndarray, latency_s: float, t_end: float) -> None:
@@ -25,7 +32,7 @@ def _run(est: TipEstimator, bias: np.ndarray, latency_s: float, t_end: float) ->
 
 
 def test_converges_to_the_bias_despite_latency_and_motion() -> None:
-    est = TipEstimator(EstimatorParams(cutoff_hz=5.0))
+    est = TipEstimator(dataclasses.replace(BASE, cutoff_hz=5.0))
     bias = np.array([0.5, -1.2, 0.3])
     _run(est, bias, latency_s=0.014, t_end=1.0)
     # Without alignment to the acquisition time, 14 ms at 10 mm/s would leave 0.14 mm.
@@ -35,7 +42,7 @@ def test_converges_to_the_bias_despite_latency_and_motion() -> None:
 
 
 def test_rejects_outliers_and_missing_frames() -> None:
-    est = TipEstimator(EstimatorParams(gate_mm=2.0))
+    est = TipEstimator(dataclasses.replace(BASE, gate_mm=2.0))
     for i in range(10):
         est.record_model(i * 0.01, np.zeros(3))
     assert est.add_sample(TrackerSample(1, 0.0, np.array([0.1, 0, 0]), True)) == "used"
@@ -49,7 +56,7 @@ def test_rejects_outliers_and_missing_frames() -> None:
 
 
 def test_persistent_jump_resyncs() -> None:
-    est = TipEstimator(EstimatorParams(gate_mm=1.0, gate_reset_after=3))
+    est = TipEstimator(dataclasses.replace(BASE, gate_mm=1.0, gate_reset_after=3))
     for i in range(20):
         est.record_model(i * 0.01, np.zeros(3))
     est.add_sample(TrackerSample(1, 0.0, np.zeros(3), True))
@@ -63,7 +70,7 @@ def test_persistent_jump_resyncs() -> None:
 
 def test_estimator_params_validate() -> None:
     with pytest.raises(ValueError, match="cutoff_hz"):
-        EstimatorParams(cutoff_hz=0.0)
+        dataclasses.replace(BASE, cutoff_hz=0.0)
 
 
 def test_backlash_offset_slews_within_its_rate() -> None:

@@ -1,5 +1,6 @@
 """The servo loop against an ideal robot: tracking, and each safety reaction."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -7,24 +8,26 @@ import pytest
 from ideal_plant import IdealRobot
 
 import kinematics
-import qp
 import trajectories
-from service.control.controllers import PaperController, PaperParams, QPController, QPLawParams
+from service.config import build
+from service.control.controllers import PaperController, QPController
 from service.control.loop import LoopParams, ServoLoop
-from service.control.safety import SafetyParams
 from service.control.state import OperatingState
 
 P = kinematics.ManipulatorParams()
+D = build.default_parameters()
+PARTS = {"safety": D.safety, "estimator": D.estimator, "backlash": D.backlash}
 
 
 def make_loop(robot: IdealRobot, feedback: str = "closed", controller: str = "qp", **kw):  # type: ignore[no-untyped-def]
     if controller == "qp":
-        ctrl = QPController(P, QPLawParams(), qp.Weights(damping=1e-4, smoothing=1e-3))
+        ctrl = QPController(P, D.qp_law, D.weights)
     else:
-        ctrl = PaperController(P, PaperParams())
+        ctrl = PaperController(P, D.paper_law)
     period = 0.002 if controller == "qp" else 0.02
+    parts = {**PARTS, **kw}
     return ServoLoop(
-        P, robot, robot, robot, ctrl, LoopParams(period_s=period, feedback=feedback), **kw
+        P, robot, robot, robot, ctrl, LoopParams(period_s=period, feedback=feedback), **parts
     )
 
 
@@ -78,7 +81,9 @@ def test_no_motion_unless_enabled() -> None:
 
 def test_stale_tracker_holds_then_pauses() -> None:
     robot = IdealRobot(P)
-    loop = make_loop(robot, safety=SafetyParams(stale_hold_s=0.05, stale_fault_s=0.3))
+    loop = make_loop(
+        robot, safety=dataclasses.replace(D.safety, stale_hold_s=0.05, stale_fault_s=0.3)
+    )
     loop.command("enable")
     ref = short_line(loop, dz=20.0)
     loop.set_reference(ref)
@@ -96,7 +101,9 @@ def test_stale_tracker_holds_then_pauses() -> None:
 
 def test_stale_tracker_can_fault() -> None:
     robot = IdealRobot(P)
-    safety = SafetyParams(stale_hold_s=0.05, stale_fault_s=0.2, stale_action="fault")
+    safety = dataclasses.replace(
+        D.safety, stale_hold_s=0.05, stale_fault_s=0.2, stale_action="fault"
+    )
     loop = make_loop(robot, safety=safety)
     loop.command("enable")
     loop.set_reference(short_line(loop))
@@ -109,7 +116,7 @@ def test_stale_tracker_can_fault() -> None:
 
 def test_tracking_error_faults_and_stops_commanding_within_one_cycle() -> None:
     robot = IdealRobot(P)
-    loop = make_loop(robot, safety=SafetyParams(max_tracking_error_mm=5.0), estimator=None)
+    loop = make_loop(robot, safety=dataclasses.replace(D.safety, max_tracking_error_mm=5.0))
     loop.command("enable")
     loop.set_reference(short_line(loop, dz=30.0))
     loop.run_until(0.3)
@@ -174,7 +181,7 @@ def test_non_finite_reference_holds() -> None:
 
 def test_sustained_overruns_fault_only_with_deadlines() -> None:
     robot = IdealRobot(P)
-    ctrl = QPController(P, QPLawParams(), qp.Weights())
+    ctrl = QPController(P, D.qp_law, D.weights)
 
     class Slow:
         name = "slow"
@@ -196,7 +203,9 @@ def test_sustained_overruns_fault_only_with_deadlines() -> None:
 
     for deadlines, expect in ((False, OperatingState.ENABLED), (True, OperatingState.FAULT)):
         robot = IdealRobot(P)
-        loop = ServoLoop(P, robot, robot, robot, Slow(), LoopParams(0.002, "closed", deadlines))
+        loop = ServoLoop(
+            P, robot, robot, robot, Slow(), LoopParams(0.002, "closed", deadlines), **PARTS
+        )
         loop.command("enable")
         loop.hold_here()
         loop.run_until(0.1)
@@ -225,7 +234,9 @@ class _BrokenController:
 def test_a_raising_controller_is_held_from_construction_on() -> None:
     # The constructor's dry pass (it loads the compiled kernels) must survive it too.
     robot = IdealRobot(P)
-    loop = ServoLoop(P, robot, robot, robot, _BrokenController(), LoopParams(feedback="open"))  # type: ignore[arg-type]
+    loop = ServoLoop(
+        P, robot, robot, robot, _BrokenController(), LoopParams(0.002, "open"), **PARTS
+    )  # type: ignore[arg-type]
     chi0 = loop.chi.copy()
     loop.command("enable")
     loop.set_reference(short_line(loop))

@@ -1,5 +1,6 @@
 """The limit governor never lets a command leave a limit; the monitors' thresholds."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -8,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import kinematics as k
+from service.config import build
 from service.control.safety import (
     OverrunMonitor,
-    SafetyParams,
     first_non_finite,
     govern,
     violations,
@@ -80,9 +81,9 @@ def test_first_non_finite() -> None:
 
 def test_safety_params_validate() -> None:
     with pytest.raises(ValueError, match="stale_hold_s"):
-        SafetyParams(stale_hold_s=1.0, stale_fault_s=0.5)
+        dataclasses.replace(build.default_parameters().safety, stale_hold_s=1.0, stale_fault_s=0.5)
     with pytest.raises(ValueError, match="stale_action"):
-        SafetyParams(stale_action="ignore")
+        dataclasses.replace(build.default_parameters().safety, stale_action="ignore")
 
 
 def test_overrun_monitor_window() -> None:

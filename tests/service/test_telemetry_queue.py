@@ -10,12 +10,15 @@ from ideal_plant import IdealRobot
 from rerun.chunk import RrdReader
 
 import kinematics
-import qp
 from service import telemetry as tm
-from service.control.controllers import QPController, QPLawParams
+from service.config import build
+from service.control.controllers import QPController
 from service.control.loop import CycleRecord, LoopParams, ServoLoop
 from service.control.state import OperatingState
 from service.telemetry import RerunTelemetry, TelemetryParams
+
+D = build.default_parameters()
+PARTS = {"safety": D.safety, "estimator": D.estimator, "backlash": D.backlash}
 
 P = kinematics.ManipulatorParams()
 
@@ -44,8 +47,10 @@ def test_a_full_queue_drops_telemetry_never_control(tmp_path: Path) -> None:
     path = tmp_path / "stalled.rrd"
     tel = StalledTelemetry(TelemetryParams(rrd_path=str(path), queue_size=50), P)
     robot = IdealRobot(P)
-    ctrl = QPController(P, QPLawParams(), qp.Weights(damping=1e-4, smoothing=1e-3))
-    loop = ServoLoop(P, robot, robot, robot, ctrl, LoopParams(period_s=0.002), telemetry=tel)
+    ctrl = QPController(P, D.qp_law, D.weights)
+    loop = ServoLoop(
+        P, robot, robot, robot, ctrl, LoopParams(0.002, "closed"), telemetry=tel, **PARTS
+    )
     loop.command("enable")
     # Let the logger take a first batch and stall on it.
     loop.run_until(0.01)

@@ -14,19 +14,24 @@ from ideal_plant import IdealRobot
 from rerun.chunk import RrdReader
 
 import kinematics
-import qp
 import trajectories
 from service import telemetry as tm
-from service.control.controllers import QPController, QPLawParams
+from service.config import build
+from service.control.controllers import QPController
 from service.control.loop import CycleRecord, LoopParams, ServoLoop
 from service.telemetry import RerunTelemetry, TelemetryParams
+
+D = build.default_parameters()
+PARTS = {"safety": D.safety, "estimator": D.estimator, "backlash": D.backlash}
 
 P = kinematics.ManipulatorParams()
 
 
 def _loop(robot: IdealRobot, tel: RerunTelemetry | None) -> ServoLoop:
-    ctrl = QPController(P, QPLawParams(), qp.Weights(damping=1e-4, smoothing=1e-3))
-    return ServoLoop(P, robot, robot, robot, ctrl, LoopParams(period_s=0.002), telemetry=tel)
+    ctrl = QPController(P, D.qp_law, D.weights)
+    return ServoLoop(
+        P, robot, robot, robot, ctrl, LoopParams(0.002, "closed"), telemetry=tel, **PARTS
+    )
 
 
 def _read(path: Path) -> dict[str, list[Any]]:
