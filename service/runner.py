@@ -65,13 +65,16 @@ class RunResult:
 
 def _apply_fault(robot: Any, loop: ServoLoop, ev: FaultEvent, t: float) -> None:
     if ev.kind == "load":
-        robot.set_tip_load_g(float(ev.value or 0.0))
+        assert ev.value is not None  # the schema requires it
+        robot.set_tip_load_g(float(ev.value))
     elif ev.kind == "latency":
-        robot.set_tracker_latency_s(float(ev.value or 0.0) * 1e-3)
+        assert ev.value is not None
+        robot.set_tracker_latency_s(float(ev.value) * 1e-3)
     elif ev.kind == "tracker_dropout":
         robot.set_tracker_occluded(True)
     elif ev.kind == "tracker_outliers":
-        robot.set_tracker_outlier_rate(float(ev.value or 0.0))
+        assert ev.value is not None
+        robot.set_tracker_outlier_rate(float(ev.value))
     elif ev.kind == "link_loss":
         robot.link.close()
 
@@ -184,14 +187,22 @@ def _run_on(
             if rerun_sink is not None:
                 rerun_sink.submit_truth(rec, truth.tip_mm, lambda: truth.backbone_mm)
             trace.p_cmd_mm.append(rec.p_model_mm)
-            trace.in_window.append(bool(in_window) and t_ref <= ref.duration_s)
+            # The statistics are over the motion proper: a paused or faulted stretch is
+            # not tracking (the reference runs on while the robot stands).
+            trace.in_window.append(
+                bool(in_window) and t_ref <= ref.duration_s and rec.state is OperatingState.ENABLED
+            )
             trace.segment_label.append(label.label if label is not None else "")
         sample = loop.last_meas
         if sample is not None and sample.frame != last_frame and sample.position_mm is not None:
             last_frame = sample.frame
             t_then = sample.timestamp_s - loop.reference_t0_s
             lab = segment_at(t_then) if segment_at is not None else None
-            if (lab is None or lab.kind != "approach") and 0.0 <= t_then <= ref.duration_s:
+            if (
+                (lab is None or lab.kind != "approach")
+                and 0.0 <= t_then <= ref.duration_s
+                and rec.state is OperatingState.ENABLED
+            ):
                 p_d_then, _, _ = ref.sample(t_then)
                 trace.meas_t_s.append(sample.timestamp_s)
                 trace.meas_mm.append(np.asarray(sample.position_mm, dtype=float))
@@ -209,7 +220,10 @@ def _run_on(
     while t_next < t_end - 1e-12 and loop.state.state is not OperatingState.FAULT:
         now = clock.now_s()
         if robot is not None:
-            while pending and pending[0].t_s <= now:
+            # [[faults]] t_s counts from the trajectory's start (the loop enabled), not from
+            # the clock's zero: a motion calibration before it takes ~17 s.
+            t_traj = now - loop.reference_t0_s
+            while pending and pending[0].t_s <= t_traj:
                 ev = pending.pop(0)
                 _apply_fault(robot, loop, ev, now)
                 if ev.duration_s is not None:
@@ -230,6 +244,8 @@ def _run_on(
     wall = time.perf_counter() - wall0
     plant.close()
     summary = summarise(sc, loop, trace, clock.now_s(), wall)
+    # The origin of [[faults]] t_s and of the trace's reference time (clock time, s).
+    summary["trajectory_t0_s"] = round(loop.reference_t0_s, 6)
     if built.calibration is not None:
         summary["calibration"] = built.calibration
     if auto_hz is not None:
@@ -268,6 +284,21 @@ def smoothness(trace: RunTrace, period_s: float) -> dict[str, float]:
     }
 
 
+def _share(n: int, total: int) -> float:
+    return round(n / total, 6) if total else 0.0
+
+
+def holds_summary(loop: ServoLoop) -> dict[str, Any]:
+    """Holds as a share of the ENABLED cycles, with their causes (cycles each)."""
+    st = loop.stats
+    n = sum(st.holds.values())
+    return {
+        "share": _share(n, st.enabled_cycles),
+        "cycles": n,
+        "causes": dict(sorted(st.holds.items())),
+    }
+
+
 def summarise(
     sc: Scenario, loop: ServoLoop, trace: RunTrace, sim_s: float, wall_s: float
 ) -> dict[str, Any]:
@@ -298,7 +329,10 @@ def summarise(
         "cycle_us": {"p50": _pct(st.compute_us, 50), "p99": _pct(st.compute_us, 99)},
         "cycles": st.cycles,
         "overruns": st.overruns,
-        "holds": dict(st.holds),
+        "holds": holds_summary(loop),
+        "limited_share": _share(st.enabled_status.get("LIMITED", 0), st.enabled_cycles),
+        "tracker_latency_max_ms": round(st.max_latency_ms, 3),
+        "warnings": [{"t_s": round(t, 4), "message": m} for t, m in st.warnings],
         "tracker": dict(st.tracker_events),
         "state": loop.state.state.value,
         "faults": faults,

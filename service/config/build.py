@@ -113,12 +113,126 @@ def check_sections(sc: Scenario, source: str) -> None:
             and sc.trajectory.file is None
         ):
             raise ScenarioError("trajectory: kind = 'waypoints' needs waypoints_mm or file")
+        if sc.trajectory.waypoints_mm is not None and sc.trajectory.file is not None:
+            raise ScenarioError(
+                "trajectory.waypoints_mm and trajectory.file: give one of them, not both"
+            )
         if sc.controller.type == "qp":
             solver_name(sc)
         if sc.hardware is not None:
             hardware_config(sc)
+        check_speeds(sc)
+        check_stale_thresholds(sc)
+        check_plan(sc)
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
+
+
+def check_speeds(sc: Scenario) -> None:
+    """The backlash offset's slew is reserved from each bending slider's speed limit
+    (service.control.compensation): a reserve as large as the limit leaves the controller
+    an empty speed range (lower > upper) and every cycle's step fails."""
+    c = sc.compensation
+    if not (c.identify or c.backlash_mm > 0.0):
+        return
+    params = manipulator_params(sc)
+    slider_max = min(params.motor_speed_max[2:])
+    if c.rate_mm_s >= slider_max:
+        raise ScenarioError(
+            f"compensation.rate_mm_s = {c.rate_mm_s:g} mm/s is reserved from the bending "
+            f"sliders' speed limit manipulator.motor_speed_max (slowest slider "
+            f"{slider_max:g} mm/s) and must be below it, or no motion is left"
+        )
+
+
+def check_stale_thresholds(sc: Scenario) -> None:
+    """A closed loop sees a frame up to one period after it arrived, and the frame is
+    already the tracker's latency old, plus up to one frame interval: a hold age below
+    that would hold (or pause) a live tracker."""
+    if sc.controller.loop != "closed":
+        return
+    tracker = plant_params(sc)[1]
+    latency_ms = (
+        sc.hardware.tracker_latency_ms if sc.hardware is not None else tracker.latency_s * 1e3
+    )
+    oldest_ms = sc.controller.period_ms + latency_ms + 1e3 / tracker.rate_hz
+    if sc.safety.stale_hold_ms <= oldest_ms:
+        raise ScenarioError(
+            f"safety.stale_hold_ms = {sc.safety.stale_hold_ms:g} ms: a live tracker's newest "
+            f"frame can be {oldest_ms:.0f} ms old at a controller.period_ms of "
+            f"{sc.controller.period_ms:g} ms ({latency_ms:g} ms latency, "
+            f"{tracker.rate_hz:g} Hz): raise stale_hold_ms above it (and stale_fault_ms, "
+            f"hold_max_ms with it) or shorten the period"
+        )
+
+
+#: A target the IK cannot bring the tip closer to than this, within the limits, is refused.
+REACH_TOL_MM = 0.1
+
+
+def plan_targets(sc: Scenario, params: ManipulatorParams) -> list[tuple[str, np.ndarray]]:
+    """The points the trajectory must reach (cube vertices, waypoints or the target), named
+    for messages."""
+    tr = sc.trajectory
+    if tr.kind == "cube":
+        centre = np.asarray(
+            kinematics.default_cube_center_mm(params) if tr.center_mm is None else tr.center_mm,
+            dtype=float,
+        )
+        verts = trajectories.cube_vertices_mm(tr.edge_mm, centre)
+        return [(f"cube vertex {i}", np.asarray(v, dtype=float)) for i, v in enumerate(verts)]
+    if tr.kind == "waypoints":
+        pts = (
+            trajectories.load_waypoints(tr.file)
+            if tr.file is not None
+            else np.asarray(tr.waypoints_mm, dtype=float)
+        )
+        return [(f"waypoint {i}", np.asarray(p, dtype=float)) for i, p in enumerate(pts)]
+    return [("trajectory.target_mm", np.asarray(tr.target_mm, dtype=float))]
+
+
+def check_plan(sc: Scenario) -> None:
+    """Before anything moves: the reference as it would be planned from the nominal start
+    pose (every trajectory field, its file), every target reachable within the limits (IK
+    within the joint, polygon and stroke rows), and every timed fault inside the run."""
+    params = manipulator_params(sc)
+    chi0 = kinematics.rest_configuration(params)
+    ref = make_reference(sc, params, kinematics.tip_position_chi(params, chi0))
+    try:
+        targets = plan_targets(sc, params)
+    except (ValueError, OSError) as exc:
+        raise ScenarioError(f"trajectory: {exc}") from None
+    rows = kinematics.limit_rows(params, sc.limits.n_sides)
+    chi = chi0
+    for name, p in targets:
+        res = kinematics.solve_ik(params, p, chi, tol_mm=1e-6, n_sides=sc.limits.n_sides)
+        if not (res.within_limits and res.residual_mm <= REACH_TOL_MM):
+            y = rows.A @ res.chi
+            tol = 1e-6 * (1.0 + np.abs(y))
+            with np.errstate(invalid="ignore"):
+                at_bound = (y >= rows.upper - tol) | (y <= rows.lower + tol)
+            # One name per kind of row (the polygon's 16 sides are one bend limit).
+            binding = list(
+                dict.fromkeys(
+                    n.rstrip("0123456789").rstrip("_")
+                    for n, b in zip(rows.names, at_bound, strict=True)
+                    if b
+                )
+            )
+            raise ScenarioError(
+                f"trajectory: {name} {np.round(p, 2).tolist()} mm is out of reach within the "
+                f"limits: the nearest in-limit tip is {res.residual_mm:.2f} mm away, with "
+                f"{', '.join(binding) or 'no row'} at its bound; move or shrink the path, or "
+                "widen [limits]"
+            )
+        chi = res.chi
+    t_end = min(ref.duration_s + sc.settle_s, sc.max_duration_s)
+    for i, ev in enumerate(sc.faults):
+        if ev.t_s >= t_end:
+            raise ScenarioError(
+                f"faults.{i}.t_s = {ev.t_s:g} s: after the run's end ({t_end:.1f} s after the "
+                "trajectory starts, settle_s included); it would never take place"
+            )
 
 
 def solver_name(sc: Scenario) -> str:
@@ -147,6 +261,11 @@ def safety_params(sc: Scenario) -> SafetyParams:
             max_tracking_error_mm=s.max_tracking_error_mm,
             overrun_window=s.overrun_window,
             overrun_fault_count=s.overrun_fault_count,
+            hold_max_s=s.hold_max_ms * 1e-3,
+            hold_window_s=s.hold_window_s,
+            hold_duty_max=s.hold_duty_max,
+            tracker_latency_max_s=s.tracker_latency_max_ms * 1e-3,
+            solver_error_fault_count=s.solver_error_fault_count,
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None

@@ -26,11 +26,12 @@ Command-line overrides use the same dotted paths (``--set controller.loop=open``
 
 from __future__ import annotations
 
+import itertools
 import math
 import tomllib
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 import qp
 
@@ -42,7 +43,9 @@ class ScenarioError(ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    # strict: a string is never a number ("0" for a seed is a typo, not a zero) and a
+    # number never a bool; integers are still accepted where a float is meant.
+    model_config = ConfigDict(frozen=True, extra="forbid", strict=True)
 
     @field_validator("*", mode="before")
     @classmethod
@@ -152,7 +155,11 @@ class TrajectorySection(_Section):
 
 class SafetySection(_Section):
     """See service.control.safety.SafetyParams: ``stale_hold_ms``, ``stale_fault_ms`` (ms),
-    ``stale_action`` ("pause" | "fault"), ``max_tracking_error_mm`` (mm), overrun window."""
+    ``stale_action`` ("pause" | "fault"), ``max_tracking_error_mm`` (mm), overrun window;
+    the hold monitor: ``hold_max_ms`` (ms) one hold at most this long, ``hold_duty_max``
+    (0-1) of the last ``hold_window_s`` (s) held at most; ``tracker_latency_max_ms`` (ms)
+    capture-to-loop latency of the tracker's frames; ``solver_error_fault_count`` (cycles)
+    failed controller steps in a row → FAULT."""
 
     stale_hold_ms: float = Field(50.0, gt=0.0)
     stale_fault_ms: float = Field(500.0, gt=0.0)
@@ -160,20 +167,60 @@ class SafetySection(_Section):
     max_tracking_error_mm: float = Field(15.0, gt=0.0)
     overrun_window: int = Field(50, ge=1)
     overrun_fault_count: int = Field(10, ge=1)
+    hold_max_ms: float = Field(500.0, gt=0.0)
+    hold_window_s: float = Field(2.0, gt=0.0, le=600.0)
+    hold_duty_max: float = Field(0.5, gt=0.0, le=1.0)
+    tracker_latency_max_ms: float = Field(40.0, gt=0.0)
+    solver_error_fault_count: int = Field(25, ge=1)
 
 
 FaultKind = Literal["tracker_dropout", "tracker_outliers", "load", "latency", "link_loss"]
 
 
+#: What each fault kind takes: (needs ``value``, its range and unit, needs ``duration_s``).
+FAULT_FIELDS: dict[str, tuple[tuple[float, float, str] | None, bool]] = {
+    "tracker_dropout": (None, True),
+    "tracker_outliers": ((0.0, 1.0, "rate per frame"), True),
+    "load": ((0.0, 2000.0, "g"), False),
+    "latency": ((0.0, 1000.0, "ms"), False),
+    "link_loss": (None, False),
+}
+
+
 class FaultEvent(_Section):
-    """A timed event at ``t_s`` (s): "tracker_dropout" for ``duration_s``;
-    "tracker_outliers" at rate ``value`` (0-1) for ``duration_s``; "load": tip mass
-    ``value`` g; "latency": tracker latency ``value`` ms; "link_loss": the actuator link dies."""
+    """A timed event at ``t_s`` (s after the trajectory starts, i.e. after the loop is
+    enabled; a motion calibration and the tracker sync before it do not count):
+    "tracker_dropout" for ``duration_s``; "tracker_outliers" at rate ``value`` (0-1) for
+    ``duration_s``; "load": tip mass ``value`` g (0-2000) from then on; "latency": tracker
+    latency ``value`` ms (0-1000) from then on; "link_loss": the actuator link dies."""
 
     t_s: float = Field(ge=0.0)
     kind: FaultKind
     value: float | None = None
     duration_s: float | None = Field(None, gt=0.0)
+
+    @model_validator(mode="after")
+    def _fields_of_the_kind(self) -> FaultEvent:
+        value_range, needs_duration = FAULT_FIELDS[self.kind]
+        if value_range is None and self.value is not None:
+            raise ValueError(f"value: a {self.kind!r} fault takes no value, got {self.value!r}")
+        if value_range is not None:
+            lo, hi, unit = value_range
+            if self.value is None:
+                raise ValueError(f"value: a {self.kind!r} fault needs a value ({unit})")
+            if not lo <= self.value <= hi:
+                raise ValueError(
+                    f"value: a {self.kind!r} fault's value must be in [{lo:g}, {hi:g}] {unit}, "
+                    f"got {self.value!r}"
+                )
+        if needs_duration and self.duration_s is None:
+            raise ValueError(f"duration_s: a {self.kind!r} fault needs a duration (s)")
+        if not needs_duration and self.duration_s is not None:
+            raise ValueError(
+                f"duration_s: a {self.kind!r} fault is a step, it takes no duration "
+                f"(got {self.duration_s!r})"
+            )
+        return self
 
 
 class TelemetrySection(_Section):
@@ -231,6 +278,24 @@ class Scenario(_Section):
     telemetry: TelemetrySection = Field(default_factory=TelemetrySection)
     hardware: HardwareSection | None = None
 
+    @model_validator(mode="after")
+    def _faults_apart(self) -> Scenario:
+        """Two faults of one kind must not overlap: the end of one would cancel the other
+        (dropouts, outlier bursts), or two steps at one time leave the outcome to the order."""
+        by_kind: dict[str, list[tuple[float, float, int]]] = {}
+        for i, ev in enumerate(self.faults):
+            end = ev.t_s + (ev.duration_s or 0.0)
+            by_kind.setdefault(ev.kind, []).append((ev.t_s, end, i))
+        for kind, spans in by_kind.items():
+            spans.sort()
+            for (t0, e0, i0), (t1, _, i1) in itertools.pairwise(spans):
+                if t1 < e0 or t1 == t0:
+                    raise ValueError(
+                        f"faults[{i1}] ({kind} at {t1:g} s) overlaps faults[{i0}] "
+                        f"({kind} {t0:g}-{e0:g} s): faults of one kind must not overlap"
+                    )
+        return self
+
     @field_validator("version")
     @classmethod
     def _version(cls, v: int) -> int:
@@ -244,8 +309,19 @@ class Scenario(_Section):
 def format_validation(exc: ValidationError, source: str) -> ScenarioError:
     lines = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
+        parts = [str(p) for p in err["loc"]]
+        msg = str(err["msg"]).removeprefix("Value error, ")
+        # A section's own check names the field it refused ("value: ..."): add it to the
+        # path, so the message points at faults.2.value, not at faults.2.
+        head, sep, rest = msg.partition(": ")
+        if sep and head.isidentifier() and err["type"] == "value_error":
+            parts.append(head)
+            msg = rest
+        loc = ".".join(parts) or "(top level)"
+        # Our own checks quote the value they refused; a whole section's input is noise.
+        own = err["type"] == "value_error" or not err["loc"]
+        got = "" if own else f" (got {err.get('input')!r})"
+        lines.append(f"{loc}: {msg}{got}")
     return ScenarioError(f"{source}: invalid scenario:\n  " + "\n  ".join(lines))
 
 

@@ -36,6 +36,8 @@ from service.control.compensation import BacklashCompensationParams, BacklashCom
 from service.control.controllers import ControlInput, Controller, ControlOutput
 from service.control.estimator import EstimatorParams, TipEstimator
 from service.control.safety import (
+    LATE_FRAMES_TO_ESCALATE,
+    HoldMonitor,
     OverrunMonitor,
     SafetyParams,
     first_non_finite,
@@ -124,6 +126,7 @@ class LoopStats:
     """Counters over the run."""
 
     cycles: int = 0
+    enabled_cycles: int = 0
     overruns: int = 0
     status_counts: Counter[str] = field(default_factory=Counter)
     violations: Counter[str] = field(default_factory=Counter)
@@ -132,6 +135,12 @@ class LoopStats:
     tracker_events: Counter[str] = field(default_factory=Counter)
     solve_us: list[float] = field(default_factory=list)
     compute_us: list[float] = field(default_factory=list)
+    max_latency_ms: float = 0.0
+    # ENABLED cycles by controller status (the share LIMITED is the part of the motion the
+    # hard limits shaped)
+    enabled_status: Counter[str] = field(default_factory=Counter)
+    # (t_s, message): what the operator should know about although nothing stopped
+    warnings: list[tuple[float, str]] = field(default_factory=list)
 
 
 class ServoLoop:
@@ -185,6 +194,10 @@ class ServoLoop:
         self.overrun_monitor = OverrunMonitor(
             self.safety.overrun_window, self.safety.overrun_fault_count
         )
+        self.hold_monitor = self._hold_monitor()
+        self._late_frames = 0
+        self._last_latency_s = 0.0
+        self._failed_steps = 0
         motors0 = link.read_state().positions
         self.chi = np.linalg.solve(self.M, np.asarray(motors0, dtype=float))
         self.chi_dot = np.zeros(6)
@@ -203,6 +216,18 @@ class ServoLoop:
         self._speed_check = self._motor_speed_max * (1.0 - 1e-9) * loop.period_s
         controller.set_limits(self.position_rows, self.velocity_rows)
         controller.reset(self.chi)
+
+    def _hold_monitor(self) -> HoldMonitor:
+        s = self.safety
+        return HoldMonitor(self.loop.period_s, s.hold_max_s, s.hold_window_s, s.hold_duty_max)
+
+    def _escalate(self, reason: str, t: float) -> None:
+        """A tracker-side condition that outlasted its hold: PAUSED or FAULT per
+        ``safety.stale_action``."""
+        if self.safety.stale_action == "fault":
+            self.state.fault(reason, t)
+        else:
+            self.state.pause(reason, t)
 
     def _velocity_rows(self, params: ManipulatorParams) -> LinearRows:
         """Motor-speed rows on the commanded motors (m = G M χ) for the controller, with room
@@ -231,6 +256,7 @@ class ServoLoop:
         self._speed_check = self._motor_speed_max * (1.0 - 1e-9) * self.loop.period_s
         if safety is not None:
             self.safety = safety
+            self.hold_monitor = self._hold_monitor()
         self.controller.set_limits(self.position_rows, self.velocity_rows)
 
     def set_plant_model(self, plant_hz: float) -> None:
@@ -288,6 +314,11 @@ class ServoLoop:
             self.t_enabled_s = t
             self.controller.reset(self.chi)
             self.chi_dot = np.zeros(6)
+            # Each enable starts the monitors afresh: what held before a pause is not
+            # held now.
+            self.hold_monitor.reset()
+            self._late_frames = 0
+            self._failed_steps = 0
         return ev
 
     def set_reference(self, ref: Reference, t0_s: float | None = None) -> None:
@@ -352,6 +383,14 @@ class ServoLoop:
                 what = self.estimator.add_sample(sample)
                 if what != "old":
                     self.stats.tracker_events[what] += 1
+                if what not in ("old", "invalid"):
+                    # The frame reached the loop within the last period: its latency is at
+                    # least this (so a slow loop is not taken for a slow tracker).
+                    latency = max(t - sample.timestamp_s - dt, 0.0)
+                    self.stats.max_latency_ms = max(self.stats.max_latency_ms, latency * 1e3)
+                    self._last_latency_s = latency
+                    late = latency > self.safety.tracker_latency_max_s
+                    self._late_frames = self._late_frames + 1 if late else 0
                 if what in ("used", "resync"):
                     self.last_meas = sample
                     meas_pos = sample.position_mm
@@ -393,6 +432,17 @@ class ServoLoop:
                     self.state.pause(reason, t)
             elif age > self.safety.stale_hold_s or self.estimator.samples_used == 0:
                 hold = hold or "tracker stale"
+            if self._late_frames >= LATE_FRAMES_TO_ESCALATE and self.state.motion_allowed:
+                self._escalate(
+                    f"tracker latency {self._last_latency_s * 1e3:.0f} ms on "
+                    f"{self._late_frames} frames in a row > "
+                    f"{self.safety.tracker_latency_max_s * 1e3:g} ms",
+                    t,
+                )
+        if self.state.motion_allowed:
+            why = self.hold_monitor.record(hold)
+            if why is not None:
+                self._escalate(why, t)
         if self.state.motion_allowed and hold is None:
             e = p_d - p_fb
             err = math.sqrt(float(e @ e))
@@ -424,6 +474,18 @@ class ServoLoop:
                 out = ControlOutput(np.zeros(6), np.zeros(3), "ERROR", reason=str(exc))
             if first_non_finite(chi_dot=out.chi_dot) is not None:
                 out = ControlOutput(np.zeros(6), out.xdot_ref_mm_s, "INVALID", reason="non-finite")
+            if out.status in ("ERROR", "INVALID", "INFEASIBLE"):
+                # One failed step is held (zero velocity); a run of them is a controller
+                # that cannot work with these settings: say so, with its own reason.
+                self._failed_steps += 1
+                if self._failed_steps >= self.safety.solver_error_fault_count:
+                    self.state.fault(
+                        f"controller {out.status} for {self._failed_steps} cycles in a row: "
+                        f"{out.reason or 'no reason given'}",
+                        t,
+                    )
+            else:
+                self._failed_steps = 0
         else:
             if hold is not None:
                 self.stats.holds[hold] += 1
@@ -431,6 +493,9 @@ class ServoLoop:
             if self.state.motion_allowed:
                 self.controller.reset(self.chi)
         self.stats.status_counts[out.status] += 1
+        if self.state.state is OperatingState.ENABLED:
+            self.stats.enabled_cycles += 1
+            self.stats.enabled_status[out.status] += 1
         g = govern(self.chi, out.chi_dot, dt, self.position_rows, self.velocity_rows)
         chi_prev = self.chi
         self.chi = self.chi + g.chi_dot * dt

@@ -177,6 +177,14 @@ class SafetyParams:
     ``overrun_window``/``overrun_fault_count``: that many overruns within the last
     ``overrun_window`` cycles → FAULT (only where deadlines are real: the wall clock).
 
+    Holding is itself watched (a hold that never ends is a stop the operator does not
+    see): one hold lasting longer than ``hold_max_s``, or holds taking more than
+    ``hold_duty_max`` (0-1) of the last ``hold_window_s`` → ``stale_action``, with the
+    cause. ``tracker_latency_max_s``: frames that reach the loop later than this after
+    their capture, on :data:`LATE_FRAMES_TO_ESCALATE` frames in a row → ``stale_action``.
+    ``solver_error_fault_count``: that many cycles in a row whose controller failed
+    (ERROR, INVALID, INFEASIBLE) → FAULT with the solver's reason.
+
     No field has a default here: the scenario schema ([safety]) is the one place they live
     (service.config.build.default_parameters() gives them as objects)."""
 
@@ -186,6 +194,11 @@ class SafetyParams:
     max_tracking_error_mm: float
     overrun_window: int
     overrun_fault_count: int
+    hold_max_s: float
+    hold_window_s: float
+    hold_duty_max: float
+    tracker_latency_max_s: float
+    solver_error_fault_count: int
 
     def __post_init__(self) -> None:
         if not 0.0 < self.stale_hold_s < self.stale_fault_s:
@@ -206,6 +219,66 @@ class SafetyParams:
                 "safety.overrun_fault_count must be in [1, overrun_window], got "
                 f"{self.overrun_fault_count!r}"
             )
+        for name in ("hold_max_s", "hold_window_s", "tracker_latency_max_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"safety.{name} must be a finite number > 0, got {v!r}")
+        if not 0.0 < self.hold_duty_max <= 1.0:
+            raise ValueError(f"safety.hold_duty_max must be in (0, 1], got {self.hold_duty_max!r}")
+        if self.solver_error_fault_count < 1:
+            raise ValueError(
+                "safety.solver_error_fault_count must be >= 1, got "
+                f"{self.solver_error_fault_count!r}"
+            )
+
+
+#: Late frames in a row before the latency monitor escalates: one late frame is a hiccup of
+#: the tracker's host, a run of them is a latency the feedback was not designed for.
+LATE_FRAMES_TO_ESCALATE = 3
+
+
+@dataclass
+class HoldMonitor:
+    """Watches the loop's holds: a hold is safe for a moment but, if it lasts or keeps
+    recurring, the robot is stopped without anyone being told. ``record`` takes each
+    ENABLED cycle's hold cause (None when the loop moved) and returns the reason to
+    escalate, or None."""
+
+    period_s: float
+    max_s: float
+    window_s: float
+    duty_max: float
+    _run: int = 0
+    _recent: deque[bool] = field(default_factory=deque)
+    _in_window: int = 0
+
+    @property
+    def window(self) -> int:
+        return max(1, round(self.window_s / self.period_s))
+
+    def reset(self) -> None:
+        self._run = 0
+        self._recent.clear()
+        self._in_window = 0
+
+    def record(self, cause: str | None) -> str | None:
+        held = cause is not None
+        self._run = self._run + 1 if held else 0
+        self._recent.append(held)
+        self._in_window += held
+        if len(self._recent) > self.window:
+            self._in_window -= self._recent.popleft()
+        if not held:
+            return None
+        if self._run * self.period_s > self.max_s + 1e-12:
+            return f"held for {self._run * self.period_s * 1e3:.0f} ms ({cause})"
+        if len(self._recent) >= self.window and self._in_window > self.duty_max * self.window:
+            share = self._in_window / self.window
+            return (
+                f"held {share:.0%} of the last {self.window_s:g} s, more than "
+                f"{self.duty_max:.0%} ({cause})"
+            )
+        return None
 
 
 @dataclass

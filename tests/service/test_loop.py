@@ -245,3 +245,81 @@ def test_a_raising_controller_is_held_from_construction_on() -> None:
         assert rec.qp_status == "ERROR"
     np.testing.assert_array_equal(loop.chi, chi0)
     assert loop.state.state is OperatingState.ENABLED
+
+
+def test_a_controller_that_keeps_failing_faults_with_its_reason() -> None:
+    robot = IdealRobot(P)
+    safety = dataclasses.replace(D.safety, solver_error_fault_count=10)
+    loop = ServoLoop(
+        P,
+        robot,
+        robot,
+        robot,
+        _BrokenController(),
+        LoopParams(0.002, "open"),
+        **{**PARTS, "safety": safety},
+    )  # type: ignore[arg-type]
+    loop.command("enable")
+    loop.set_reference(short_line(loop))
+    for _ in range(9):
+        loop.run_cycle()
+    assert loop.state.state is OperatingState.ENABLED  # one failed step is only held
+    loop.run_cycle()
+    assert loop.state.state is OperatingState.FAULT
+    assert "ERROR for 10 cycles" in (loop.state.fault_reason or "")
+    assert "bug in the control law" in (loop.state.fault_reason or "")
+
+
+def _enabled_on_a_line(robot: IdealRobot, **safety: float) -> ServoLoop:
+    loop = make_loop(robot, safety=dataclasses.replace(D.safety, **safety))
+    loop.command("enable")
+    loop.set_reference(short_line(loop, dz=20.0))
+    return loop
+
+
+def test_a_late_tracker_pauses_on_its_own_latency_limit() -> None:
+    # 60 ms from capture to the loop: every frame is older than the hold age when it arrives,
+    # so the loop would hold for ever with the stale timer restarting at each frame.
+    robot = IdealRobot(P)
+    robot.latency_s = 0.060
+    loop = _enabled_on_a_line(robot, tracker_latency_max_s=0.040)
+    loop.run_until(0.3)
+    assert loop.state.state is OperatingState.PAUSED
+    reason = loop.state.history[-1].reason or ""
+    assert reason.startswith("tracker latency 5") and "> 40 ms" in reason
+
+
+def test_a_hold_that_lasts_escalates_with_its_cause() -> None:
+    robot = IdealRobot(P)
+    robot.latency_s = 0.060
+    loop = _enabled_on_a_line(robot, tracker_latency_max_s=1.0, hold_max_s=0.3)
+    loop.run_until(0.25)
+    assert loop.state.state is OperatingState.ENABLED
+    loop.run_until(0.5)
+    assert loop.state.state is OperatingState.PAUSED
+    assert loop.stats.holds["tracker stale"] > 100
+    reason = loop.state.history[-1].reason or ""
+    assert "held for 3" in reason and "tracker stale" in reason
+
+
+def test_holds_that_recur_beyond_the_duty_bound_escalate() -> None:
+    # 150 ms occluded, 50 ms visible, again and again: no single hold reaches the stale or
+    # the hold limit, but the loop stands still half of the time.
+    robot = IdealRobot(P)
+    loop = _enabled_on_a_line(
+        robot, stale_hold_s=0.05, stale_fault_s=0.5, hold_window_s=1.0, hold_duty_max=0.3
+    )
+    t = 0.2
+    loop.run_until(t)
+    for _ in range(10):
+        robot.occluded = True
+        t += 0.15
+        loop.run_until(t)
+        robot.occluded = False
+        t += 0.05
+        loop.run_until(t)
+        if loop.state.state is not OperatingState.ENABLED:
+            break
+    assert loop.state.state is OperatingState.PAUSED
+    reason = loop.state.history[-1].reason or ""
+    assert "of the last 1 s" in reason and "tracker stale" in reason

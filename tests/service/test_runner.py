@@ -21,7 +21,10 @@ def _sc(**over: object):  # type: ignore[no-untyped-def]
     data = json.loads(json.dumps(SHORT))
     for key, val in over.items():
         section, _, field = key.partition("__")
-        data.setdefault(section, {})[field] = val
+        if field:
+            data.setdefault(section, {})[field] = val
+        else:
+            data[section] = val
     return scenario_from_dict(data)
 
 
@@ -61,13 +64,34 @@ def test_link_loss_faults_with_a_reason() -> None:
     s = run_scenario(scenario_from_dict(data)).summary
     assert s["state"] == "FAULT"
     assert any("link" in f["reason"] for f in s["faults"])
+    # t_s counts from the trajectory's start (the loop enabled after the tracker sync), not
+    # from the clock's zero.
+    assert s["trajectory_t0_s"] > 0.05
+    assert s["faults"][0]["t_s"] == pytest.approx(s["trajectory_t0_s"] + 0.5, abs=0.0021)
+
+
+def test_a_late_tracker_is_reported_and_its_holds_escalate() -> None:
+    # 60 ms of tracker latency from the start (a fault: configured as the tracker's own
+    # latency it is refused up front, stale_hold_ms being below it): every cycle would hold
+    # and the run end ENABLED.
+    late = [{"t_s": 0.0, "kind": "latency", "value": 60.0}]
+    s = run_scenario(_sc(faults=late)).summary
+    assert s["state"] == "PAUSED"
+    assert "tracker latency" in s["faults"][0]["reason"]
+    assert s["tracker_latency_max_ms"] == pytest.approx(60.0, abs=2.5)
+    # With the latency limit raised, the holds themselves escalate; the summary says how
+    # much of the run was held, and why.
+    s = run_scenario(_sc(faults=late, safety__tracker_latency_max_ms=100.0)).summary
+    assert s["state"] == "PAUSED" and "held for" in s["faults"][0]["reason"]
+    assert s["holds"]["share"] > 0.5 and set(s["holds"]["causes"]) == {"tracker stale"}
 
 
 def test_tracker_dropout_holds_then_recovers() -> None:
     data = json.loads(json.dumps(SHORT))
     data["faults"] = [{"t_s": 0.5, "kind": "tracker_dropout", "duration_s": 0.2}]
     s = run_scenario(scenario_from_dict(data)).summary
-    assert s["holds"].get("tracker stale", 0) > 0
+    assert s["holds"]["causes"].get("tracker stale", 0) > 0
+    assert 0.0 < s["holds"]["share"] < 0.2
     assert s["state"] == "ENABLED"
 
 

@@ -63,3 +63,97 @@ def test_malformed_files(tmp_path: Path) -> None:
     binary.write_bytes(b"\xff\xfe\x00garbage")
     with pytest.raises(ScenarioError):
         load_scenario(binary)
+
+
+SHORT_POINT = {"settle_s": 0.3, "trajectory": {"kind": "point", "target_mm": [10.0, 5.0, 210.0]}}
+
+
+@pytest.mark.parametrize(
+    "faults,needle",
+    [
+        ([{"t_s": 1.0, "kind": "latency", "value": 5000.0}], r"faults\.0\.value: .*\[0, 1000\] ms"),
+        (
+            [{"t_s": 1.0, "kind": "tracker_outliers", "value": 2.0, "duration_s": 1.0}],
+            r"faults\.0\.value: .*\[0, 1\]",
+        ),
+        ([{"t_s": 1.0, "kind": "load", "value": -100.0}], r"faults\.0\.value"),
+        ([{"t_s": 1.0, "kind": "load"}], r"faults\.0\.value: a 'load' fault needs a value"),
+        ([{"t_s": 1.0, "kind": "tracker_dropout"}], r"faults\.0\.duration_s"),
+        ([{"t_s": 1.0, "kind": "link_loss", "value": 3.0}], r"faults\.0\.value: .*takes no"),
+        ([{"t_s": 1.0, "kind": "load", "value": 50.0, "duration_s": 1.0}], r"faults\.0\.dur"),
+        (
+            [
+                {"t_s": 0.5, "kind": "tracker_dropout", "duration_s": 1.0},
+                {"t_s": 0.2, "kind": "tracker_outliers", "value": 0.5, "duration_s": 0.5},
+                {"t_s": 1.0, "kind": "tracker_dropout", "duration_s": 0.2},
+            ],
+            r"faults\[2\] \(tracker_dropout at 1 s\) overlaps faults\[0\]",
+        ),
+        (
+            [{"t_s": 1.0, "kind": "load", "value": 50.0}, {"t_s": 1.0, "kind": "load", "value": 0}],
+            r"overlaps",
+        ),
+        ([{"t_s": 60.0, "kind": "link_loss"}], r"faults\.0\.t_s = 60 s: after the run's end"),
+    ],
+)
+def test_faults_are_validated_before_the_run(faults: list, needle: str) -> None:  # type: ignore[type-arg]
+    with pytest.raises(ScenarioError, match=needle):
+        scenario_from_dict({**SHORT_POINT, "faults": faults})
+
+
+def test_a_string_is_not_a_number() -> None:
+    with pytest.raises(ScenarioError, match=r"seed: Input should be a valid integer"):
+        scenario_from_dict({"seed": "0"})
+    with pytest.raises(ScenarioError, match=r"settle_s"):
+        scenario_from_dict({"settle_s": "1.0"})
+    assert scenario_from_dict({**SHORT_POINT, "settle_s": 1}).settle_s == 1.0  # an int is a float
+
+
+def test_waypoints_and_a_file_are_refused_together(tmp_path: Path) -> None:
+    f = tmp_path / "w.csv"
+    f.write_text("0,0,210\n5,0,210\n")
+    tr = {"kind": "waypoints", "waypoints_mm": [[0.0, 0.0, 205.0]], "file": str(f)}
+    with pytest.raises(ScenarioError, match=r"waypoints_mm and trajectory\.file"):
+        scenario_from_dict({"trajectory": tr})
+    with pytest.raises(ScenarioError, match=r"trajectory"):
+        scenario_from_dict({"trajectory": {"kind": "waypoints", "file": str(tmp_path / "no.csv")}})
+
+
+def test_the_backlash_reserve_must_leave_the_sliders_speed() -> None:
+    # 5 mm/s of the sliders' 4 mm/s reserved for the offset: every QP had lower > upper.
+    for comp, manip in (
+        ({"identify": True, "rate_mm_s": 5.0}, {}),
+        ({"backlash_mm": 0.2}, {"motor_speed_max": [1.0, 20.0, 1.5, 1.5, 1.5, 1.5]}),
+    ):
+        with pytest.raises(ScenarioError, match=r"compensation\.rate_mm_s.*motor_speed_max"):
+            scenario_from_dict({"compensation": comp, "manipulator": manip})
+    scenario_from_dict({"compensation": {"identify": True, "rate_mm_s": 2.0}})
+
+
+def test_stale_thresholds_must_allow_for_the_period() -> None:
+    with pytest.raises(ScenarioError, match=r"safety\.stale_hold_ms = 50 ms.*period_ms of 100"):
+        scenario_from_dict({"controller": {"period_ms": 100.0}})
+    sc = scenario_from_dict(
+        {
+            "controller": {"period_ms": 100.0},
+            "safety": {"stale_hold_ms": 200.0, "stale_fault_ms": 800.0, "hold_max_ms": 800.0},
+        }
+    )
+    assert sc.controller.period_ms == 100.0
+    scenario_from_dict({"controller": {"period_ms": 100.0, "loop": "open"}})
+
+
+@pytest.mark.parametrize(
+    "data,needle",
+    [
+        ({"limits": {"theta_max_deg": 20.0}}, r"cube vertex 0 .* out of reach.*seg1_bend"),
+        ({"trajectory": {"kind": "point", "target_mm": [0.0, 0.0, 100.0]}}, r"with d at"),
+        (
+            {"trajectory": {"kind": "waypoints", "waypoints_mm": [[0, 0, 205], [150, 0, 150]]}},
+            r"waypoint 1 \[150\.0, 0\.0, 150\.0\] mm is out of reach",
+        ),
+    ],
+)
+def test_unreachable_targets_are_refused_before_the_run(data: dict, needle: str) -> None:  # type: ignore[type-arg]
+    with pytest.raises(ScenarioError, match=needle):
+        scenario_from_dict(data)
