@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -121,6 +122,46 @@ def _add_telemetry_args(p: argparse.ArgumentParser, multi: bool) -> None:
     )
 
 
+#: The exit codes of ``contiq`` (README.md lists them).
+EXIT_DONE = 0
+EXIT_INVALID_INPUT = 2
+EXIT_DEVICE = 3
+EXIT_FAULT = 4
+
+#: FAULT reasons that are the devices' failing, not the controller's (service.control.loop).
+_DEVICE_FAULTS = ("actuator link:", "tracker:")
+
+
+def finite_or_none(value: Any) -> Any:
+    """``value`` with every non-finite float (NaN, ±inf) replaced by None, recursively: JSON
+    has no NaN, and a statistic of no samples is "none", not a number."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_none(v) for v in value]
+    if isinstance(value, np.generic):
+        return finite_or_none(value.item())
+    return value
+
+
+def strict_json(value: Any, indent: int | None = 2) -> str:
+    """Strict JSON (RFC 8259: no NaN or Infinity tokens)."""
+    return json.dumps(finite_or_none(value), indent=indent, allow_nan=False)
+
+
+def run_exit_code(summary: dict[str, Any]) -> int:
+    """0 for a run that did not fault; 3 when it faulted because a device or its link
+    failed; 4 for any other FAULT (the controller's monitors stopped it)."""
+    if summary.get("state") != "FAULT":
+        return EXIT_DONE
+    reasons = [f["reason"] for f in summary.get("faults", []) if f.get("state") == "FAULT"]
+    if reasons and reasons[-1].startswith(_DEVICE_FAULTS):
+        return EXIT_DEVICE
+    return EXIT_FAULT
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from service.config.load import load_scenario
     from service.runner import run_scenario
@@ -128,12 +169,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario, (args.set or []) + _telemetry_overrides(args))
     res = run_scenario(sc)
     if args.json:
-        print(json.dumps(res.summary, indent=2))
+        print(strict_json(res.summary))
     else:
         _print_summary(res.summary)
         if "telemetry" in res.summary:
             _print_telemetry(res.summary["telemetry"])
-    return 0
+    code = run_exit_code(res.summary)
+    if code != EXIT_DONE:
+        last = res.summary["faults"][-1]["reason"] if res.summary["faults"] else "FAULT"
+        print(f"contiq: run ended in FAULT: {last} (exit {code})", file=sys.stderr)
+    return code
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
@@ -377,12 +422,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))
-    except (ValueError, OSError) as exc:
-        print(f"contiq: error: {exc}", file=sys.stderr)
-        return 2
     except LinkError as exc:  # a device that does not answer, or a link that failed
+        print(f"contiq: device error: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
+    except _INPUT_OS_ERRORS as exc:  # a file named in the scenario or on the command line
         print(f"contiq: error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_INVALID_INPUT
+    except OSError as exc:  # sockets, devices: the hardware path
+        print(f"contiq: device error: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
+    except ValueError as exc:
+        print(f"contiq: error: {exc}", file=sys.stderr)
+        return EXIT_INVALID_INPUT
+
+
+_INPUT_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.interfaces import LinkError
 from service.config import build
 from service.config.scenario import FaultEvent, Scenario
 from service.control.controllers import QPController
@@ -242,8 +243,15 @@ def _run_on(
             t_next = clock.now_s()  # after a long stall, do not burst to catch up
         clock.sleep_until(t_next)
     wall = time.perf_counter() - wall0
-    plant.close()
+    close_error: str | None = None
+    try:
+        plant.close()
+    except (LinkError, OSError) as exc:
+        # The run has happened: a device that fails to close must not lose its summary.
+        close_error = f"closing the devices failed: {exc}"
     summary = summarise(sc, loop, trace, clock.now_s(), wall)
+    if close_error is not None:
+        summary["close_error"] = close_error
     # The origin of [[faults]] t_s and of the trace's reference time (clock time, s).
     summary["trajectory_t0_s"] = round(loop.reference_t0_s, 6)
     if built.calibration is not None:
