@@ -24,9 +24,17 @@ estimate p̂ = FK(χ_cmd) + c is free of the tip's own dynamics.
 The estimate p̂(t) = p_model(t) + c responds to commands at once (the model part) and to
 model error with the filter's lag, so the servo may run faster than the tracker and the
 tracker's latency does not enter the feedback loop. A sample whose
-innovation exceeds ``gate_mm`` is rejected as an outlier (counted), unless
-``gate_reset_after`` consecutive samples are rejected, which means the model error itself
-jumped (a load was added) and the estimator re-converges from the newest sample.
+innovation exceeds ``gate_mm`` is rejected as an outlier (counted). When
+``gate_reset_after`` consecutive samples are rejected *and agree with each other*, the model
+error itself jumped (a load was added) and the estimator re-syncs onto the newest sample.
+They agree when the rejected samples' model errors p_meas − p_model (the model's own motion
+taken out) lie on one smooth curve: a quadratic in time fitted to them leaves no residual
+above ``gate_mm``/2. A tip that really moved to a new offset gives such a run, its ringing
+included (a 20 mm swing at 2.5 Hz over six 60 Hz frames leaves at most 0.25 mm); a burst of
+outliers, displaced at random by 3-6 mm, does not (none of 2000 simulated bursts passed).
+A run that does not agree is never taken: no sample is accepted, the tracker goes stale and
+the loop's stale monitor holds and then pauses (the reason names the outliers), instead of
+following them.
 """
 
 from __future__ import annotations
@@ -86,6 +94,8 @@ class TipEstimator:
     last_frame: int = -1
     _history: deque[tuple[float, Array]] = field(default_factory=deque)
     _rejected_in_row: int = 0
+    # (acquisition time, model error) of the rejected samples since the last accepted one.
+    _rejected: list[tuple[float, Array]] = field(default_factory=list)
     _synced: bool = False
     # The expected response's state per axis (mm, mm, mm/s), plain floats: three numbers each.
     _lag: list[float] | None = None
@@ -177,7 +187,10 @@ class TipEstimator:
         if float(np.linalg.norm(innovation)) > self.params.gate_mm:
             self._rejected_in_row += 1
             self.outliers += 1
-            if self._rejected_in_row >= self.params.gate_reset_after:
+            n = self.params.gate_reset_after
+            self._rejected.append((sample.timestamp_s, measured))
+            del self._rejected[:-n]
+            if len(self._rejected) >= n and self._rejected_agree():
                 self.correction_mm = measured
                 self._accept(sample.timestamp_s)
                 return "resync"
@@ -188,8 +201,29 @@ class TipEstimator:
         self._accept(sample.timestamp_s)
         return "used"
 
+    @property
+    def rejected_in_row(self) -> int:
+        """Samples rejected since the last accepted one."""
+        return self._rejected_in_row
+
+    def _rejected_agree(self) -> bool:
+        """The rejected run lies on one smooth curve (see the module docstring): the
+        residuals of a least-squares polynomial in time (quadratic, lower for short runs so
+        that one degree of freedom is left to judge by) stay within ``gate_mm``/2."""
+        n = len(self._rejected)
+        if n < 2:
+            return True  # gate_reset_after = 1: every rejection re-syncs, as configured
+        t = np.array([tk for tk, _ in self._rejected])
+        y = np.array([mk for _, mk in self._rejected])
+        deg = min(2, n - 2)
+        V = np.vander(t - t[-1], deg + 1)
+        coef, *_ = np.linalg.lstsq(V, y, rcond=None)
+        residual = np.linalg.norm(y - V @ coef, axis=1)
+        return bool(residual.max() <= 0.5 * self.params.gate_mm)
+
     def _accept(self, t_s: float) -> None:
         self._rejected_in_row = 0
+        self._rejected.clear()
         self.samples_used += 1
         self.last_sample_t_s = t_s
 

@@ -424,14 +424,17 @@ class ServoLoop:
         # 5. monitors
         if closed and self.state.motion_allowed:
             age = t - max(self.estimator.last_sample_t_s, self.t_enabled_s)
+            outliers = self.estimator.rejected_in_row
             if age > self.safety.stale_fault_s:
                 reason = f"tracker stale for {age * 1e3:.0f} ms"
+                if outliers:
+                    reason += f" (tracker outliers: {outliers} in a row that do not agree)"
                 if self.safety.stale_action == "fault":
                     self.state.fault(reason, t)
                 else:
                     self.state.pause(reason, t)
             elif age > self.safety.stale_hold_s or self.estimator.samples_used == 0:
-                hold = hold or "tracker stale"
+                hold = hold or ("tracker outliers" if outliers else "tracker stale")
             if self._late_frames >= LATE_FRAMES_TO_ESCALATE and self.state.motion_allowed:
                 self._escalate(
                     f"tracker latency {self._last_latency_s * 1e3:.0f} ms on "

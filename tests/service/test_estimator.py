@@ -86,3 +86,39 @@ def test_backlash_offset_slews_within_its_rate() -> None:
     # Below the deadband the direction is kept.
     out = comp.apply(np.zeros(6), np.zeros(6), dt)
     assert np.allclose(out, [0, 0, 0.1, -0.1, 0, 0])
+
+
+def _rejections(est: TipEstimator, errors: np.ndarray, t0: float = 0.21) -> list[str]:
+    return [
+        est.add_sample(TrackerSample(10 + k, t0 + k / 60.0, e, True)) for k, e in enumerate(errors)
+    ]
+
+
+def _synced_at_zero(**over: float) -> TipEstimator:
+    est = TipEstimator(dataclasses.replace(BASE, gate_mm=3.0, gate_reset_after=6, **over))
+    for i in range(200):
+        est.record_model(i * 0.002, np.zeros(3))
+    assert est.add_sample(TrackerSample(1, 0.2, np.zeros(3), True)) == "used"
+    return est
+
+
+def test_a_burst_of_outliers_is_never_synced_onto() -> None:
+    # 100 % outliers, 3-6 mm in random directions (the simulator's): before, the sixth
+    # rejection in a row re-synced the filter onto whichever outlier came last.
+    rng = np.random.default_rng(1)
+    d = rng.normal(size=(20, 3))
+    d *= (rng.uniform(3.0, 6.0, size=20) / np.linalg.norm(d, axis=1))[:, None]
+    est = _synced_at_zero()
+    assert _rejections(est, d) == ["outlier"] * 20
+    assert np.allclose(est.correction_mm, 0.0)
+    assert est.rejected_in_row == 20
+
+
+def test_a_real_jump_resyncs_even_while_the_tip_rings() -> None:
+    # A load hung at the tip: the error drops by 10 mm and swings ±4 mm at 2.5 Hz.
+    t = np.arange(8) / 60.0
+    sag = np.zeros((8, 3))
+    sag[:, 1] = -10.0 + 4.0 * np.cos(2 * np.pi * 2.5 * t)
+    est = _synced_at_zero()
+    assert _rejections(est, sag) == ["outlier"] * 5 + ["resync", "used", "used"]
+    assert est.correction_mm[1] < -5.0

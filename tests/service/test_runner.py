@@ -140,3 +140,13 @@ def test_cli_set_overrides(tmp_path: Path, override: str) -> None:
     summary = json.loads(out.stdout)
     key, _, val = override.partition("=")
     assert summary[key.split(".")[1] if key.endswith("loop") else "controller"] == val
+
+
+def test_a_sustained_outlier_burst_is_not_followed_and_escalates() -> None:
+    # 100 % outliers for 2 s: before, the estimator re-synced onto them every sixth frame and
+    # the run went on ENABLED with no fault.
+    burst = [{"t_s": 0.3, "kind": "tracker_outliers", "value": 1.0, "duration_s": 2.0}]
+    s = run_scenario(_sc(faults=burst, settle_s=2.5)).summary
+    assert s["state"] == "PAUSED"
+    assert "tracker outliers" in s["faults"][0]["reason"]
+    assert set(s["holds"]["causes"]) == {"tracker outliers"}
