@@ -14,6 +14,7 @@ import numpy as np
 
 import kinematics
 from drivers.interfaces import LinkError
+from service.control.calibration import CalibrationError
 
 
 def _cmd_vertices(args: argparse.Namespace) -> int:
@@ -422,7 +423,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))
-    except LinkError as exc:  # a device that does not answer, or a link that failed
+    except (LinkError, CalibrationError) as exc:  # a device that does not answer or see
         print(f"contiq: device error: {exc}", file=sys.stderr)
         return EXIT_DEVICE
     except _INPUT_OS_ERRORS as exc:  # a file named in the scenario or on the command line

@@ -180,6 +180,11 @@ def identify_hysteresis(
     )
 
 
+class CalibrationError(RuntimeError):
+    """The motion calibration could not measure what it must (e.g. a blind tracker): the run
+    must not start on a compensation of zero that nobody asked for."""
+
+
 def calibrated_widths(
     link: ActuatorLink,
     tracker: Tracker,
@@ -189,10 +194,18 @@ def calibrated_widths(
     params: CalibrationParams,
     base_from_marker: Array | None = None,
 ) -> tuple[tuple[float, float, float, float], dict[str, list[float]]]:
-    """Identify the hysteresis and return the widths to compensate (``fraction`` of each;
-    0 where it could not be measured) with a summary for the run report."""
+    """Identify the hysteresis and return the widths to compensate (``fraction`` of each)
+    with a summary for the run report. Raises :class:`CalibrationError` naming the sliders
+    whose width could not be measured (and how many tracker samples each had)."""
     hyst = identify_hysteresis(link, tracker, clock, motors0, params, base_from_marker)
-    w = [0.0 if not math.isfinite(x) else fraction * x for x in hyst.widths_mm]
+    bad = [k for k, x in enumerate(hyst.widths_mm) if not math.isfinite(x)]
+    if bad:
+        which = ", ".join(f"slider {BENDING[k]} ({hyst.samples[k]} tracker samples)" for k in bad)
+        raise CalibrationError(
+            f"motion calibration: no hysteresis width measured for {which}; is the tracker "
+            "seeing the tip? The run was stopped before the trajectory"
+        )
+    w = [fraction * x for x in hyst.widths_mm]
     widths = (w[0], w[1], w[2], w[3])
     report = {
         "identified_mm": [round(float(x), 4) for x in hyst.widths_mm],

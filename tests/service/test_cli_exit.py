@@ -86,3 +86,16 @@ def test_invalid_input_exits_2(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert main(["run", path]) == 2
     assert "faults.0.value" in capsys.readouterr().err
     assert main(["run", str(tmp_path / "missing.toml")]) == 2
+
+
+def test_a_calibration_with_a_blind_tracker_stops_the_run(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    # Before: NaN widths became a compensation of zero and the run went on, silently.
+    path = _write(
+        tmp_path,
+        "[compensation]\nidentify = true\n[tracker]\nocclusion_windows_s = [[0.0, 1000.0]]\n",
+    )
+    assert main(["run", path]) == 3
+    err = capsys.readouterr().err
+    assert "motion calibration: no hysteresis width measured for slider 2 (0 tracker" in err
