@@ -76,6 +76,14 @@ def _print_summary(s: dict[str, Any]) -> None:
         f" overruns {s['overruns']}"
     )
     print(f"  state {s['state']}, faults {s['faults'] or 'none'}")
+    h = s["holds"]
+    print(
+        f"  held {100 * h['share']:.1f} % of the motion {h['causes'] or ''}, "
+        f"limited {100 * s['limited_share']:.1f} %, "
+        f"tracker latency max {s['tracker_latency_max_ms']:.0f} ms"
+    )
+    for w in s["warnings"]:
+        print(f"  warning at {w['t_s']:.2f} s: {w['message']}")
     print(
         f"  simulated {s['duration_s']:.1f} s in {s['wall_s']:.1f} s wall "
         f"({s['sim_speed']:.1f}x real time)"

@@ -48,6 +48,10 @@ from service.control.state import OperatingState, StateEvent, StateMachine
 
 Array = NDArray[np.float64]
 
+#: A position limit that shapes the motion for this long without a break (s) is reported as
+#: a warning (once per stretch): the target is where the limits do not let the tip go.
+LIMITED_WARN_S = 0.25
+
 
 class Reference(Protocol):
     """A tip reference: position, velocity and acceleration at time t (mm, mm/s, mm/s²)."""
@@ -198,6 +202,8 @@ class ServoLoop:
         self._late_frames = 0
         self._last_latency_s = 0.0
         self._failed_steps = 0
+        self._limited_s = 0.0
+        self._limited_rows: dict[str, None] = {}
         motors0 = link.read_state().positions
         self.chi = np.linalg.solve(self.M, np.asarray(motors0, dtype=float))
         self.chi_dot = np.zeros(6)
@@ -500,6 +506,7 @@ class ServoLoop:
             self.stats.enabled_cycles += 1
             self.stats.enabled_status[out.status] += 1
         g = govern(self.chi, out.chi_dot, dt, self.position_rows, self.velocity_rows)
+        self._watch_position_limits(out, g.limiting, t)
         chi_prev = self.chi
         self.chi = self.chi + g.chi_dot * dt
         self.chi_dot = g.chi_dot
@@ -568,6 +575,32 @@ class ServoLoop:
             self.on_record(rec)
         self.cycle += 1
         return rec
+
+    def _watch_position_limits(
+        self, out: ControlOutput, governor_row: str | None, t: float
+    ) -> None:
+        """Warn once per stretch when position rows (joint, polygon, stroke: the QP's active
+        ``pos:`` rows, or the governor's limiting row) shape the motion for LIMITED_WARN_S."""
+        rows = [n[4:] for n in out.active if n.startswith("pos:")]
+        if governor_row is not None and governor_row in self.position_rows.names:
+            rows.append(governor_row)
+        if not rows or self.state.state is not OperatingState.ENABLED:
+            self._limited_s = 0.0
+            self._limited_rows.clear()
+            return
+        before = self._limited_s
+        self._limited_s += self.loop.period_s
+        for r in rows:
+            # One name per kind of row (the 16 polygon sides of a segment are one limit).
+            self._limited_rows[r.rstrip("0123456789").rstrip("_")] = None
+        if before < LIMITED_WARN_S <= self._limited_s + 1e-12:
+            self.stats.warnings.append(
+                (
+                    t,
+                    f"position limits bind for {LIMITED_WARN_S * 1e3:.0f} ms: "
+                    f"{', '.join(self._limited_rows)} (the target is beyond them)",
+                )
+            )
 
     def run_until(self, t_end_s: float, stop_on_fault: bool = True) -> None:
         """Run cycles until the clock reaches ``t_end_s`` (or a FAULT, by default)."""

@@ -323,3 +323,23 @@ def test_holds_that_recur_beyond_the_duty_bound_escalate() -> None:
     assert loop.state.state is OperatingState.PAUSED
     reason = loop.state.history[-1].reason or ""
     assert "of the last 1 s" in reason and "tracker stale" in reason
+
+
+def test_a_target_beyond_the_limits_is_reported_while_moving() -> None:
+    # θ_max 20°: a point 60 mm off the feed axis cannot be reached; before, the loop tracked
+    # at the limit silently, ENABLED with no warning.
+    narrow = P.model_copy(update={"theta_max_rad": (math.radians(20.0),) * 2})
+    robot = IdealRobot(narrow)
+    ctrl = QPController(narrow, D.qp_law, D.weights)
+    loop = ServoLoop(narrow, robot, robot, robot, ctrl, LoopParams(0.002, "open"), **PARTS)
+    loop.command("enable")
+    ref = short_line(loop, dz=0.0, dx=55.0)
+    loop.set_reference(ref)
+    loop.run_until(ref.duration_s + 1.0)
+    assert loop.state.state is OperatingState.ENABLED
+    assert len(loop.stats.warnings) == 1
+    assert "position limits bind" in loop.stats.warnings[0][1]
+    assert "seg1_bend" in loop.stats.warnings[0][1] or "seg2_bend" in loop.stats.warnings[0][1]
+    limited = loop.stats.enabled_status["LIMITED"] / loop.stats.enabled_cycles
+    assert 0.2 < limited <= 1.0
+    assert sum(loop.stats.violations.values()) == 0
