@@ -4,7 +4,7 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: all install test lint typecheck pytest demo clean
+.PHONY: all install test lint typecheck pytest demo docs-check clean
 
 all: test
 
@@ -33,6 +33,11 @@ test: lint typecheck pytest
 
 demo: install
 	$(BIN)/contiq demo
+
+# Rerun what docs/results.md cites and fail when a documented figure drifted (~2 min; not
+# part of `make test`).
+docs-check: install
+	$(BIN)/python bench/docs_check.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

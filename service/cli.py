@@ -210,7 +210,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"report: {path}")
     if args.json:
-        print(json.dumps({"runs": runs}, indent=2))
+        print(strict_json({"runs": runs}))
     else:
         print(table_markdown(runs))
     return 0
@@ -222,7 +222,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what != "qp":
         raise ValueError(f"unknown benchmark {args.what!r} (available: qp)")
     result = run_qp_bench(cycles=args.cycles)
-    print(json.dumps(result, indent=2) if args.json else format_qp_bench(result))
+    print(strict_json(result) if args.json else format_qp_bench(result))
     return 0
 
 

@@ -146,24 +146,38 @@ def check_speeds(sc: Scenario) -> None:
 
 
 def check_stale_thresholds(sc: Scenario) -> None:
-    """A closed loop sees a frame up to one period after it arrived, and the frame is
-    already the tracker's latency old, plus up to one frame interval: a hold age below
-    that would hold (or pause) a live tracker."""
+    """The tracker monitors must let a live tracker through at the configured period. At a
+    cycle the newest frame is up to the tracker's latency plus one frame interval old, so
+    ``stale_hold_ms`` must exceed that; and after a jump of the model error the estimator
+    needs ``gate_reset_after`` frames to re-sync (one per cycle when the loop is slower than
+    the tracker), during which no sample is accepted, so ``stale_fault_ms`` and
+    ``hold_max_ms`` must exceed that time. (At controller.period_ms = 100 the loop paused a
+    live tracker as stale before this check.)"""
     if sc.controller.loop != "closed":
         return
     tracker = plant_params(sc)[1]
     latency_ms = (
         sc.hardware.tracker_latency_ms if sc.hardware is not None else tracker.latency_s * 1e3
     )
-    oldest_ms = sc.controller.period_ms + latency_ms + 1e3 / tracker.rate_hz
-    if sc.safety.stale_hold_ms <= oldest_ms:
+    frame_ms = 1e3 / tracker.rate_hz
+    newest_ms = latency_ms + frame_ms
+    if sc.safety.stale_hold_ms <= newest_ms:
         raise ScenarioError(
             f"safety.stale_hold_ms = {sc.safety.stale_hold_ms:g} ms: a live tracker's newest "
-            f"frame can be {oldest_ms:.0f} ms old at a controller.period_ms of "
-            f"{sc.controller.period_ms:g} ms ({latency_ms:g} ms latency, "
-            f"{tracker.rate_hz:g} Hz): raise stale_hold_ms above it (and stale_fault_ms, "
-            f"hold_max_ms with it) or shorten the period"
+            f"frame can be {newest_ms:.0f} ms old ({latency_ms:g} ms latency, "
+            f"{tracker.rate_hz:g} Hz): raise it above that"
         )
+    resync_ms = latency_ms + sc.estimator.gate_reset_after * max(sc.controller.period_ms, frame_ms)
+    for name in ("stale_fault_ms", "hold_max_ms"):
+        v = getattr(sc.safety, name)
+        if v <= resync_ms:
+            raise ScenarioError(
+                f"safety.{name} = {v:g} ms: at controller.period_ms = "
+                f"{sc.controller.period_ms:g} the estimator needs {resync_ms:.0f} ms to re-sync "
+                f"(estimator.gate_reset_after = {sc.estimator.gate_reset_after} frames, one "
+                f"per {max(sc.controller.period_ms, frame_ms):.1f} ms, plus the latency), and "
+                "would stop a live tracker: raise it above that, or shorten the period"
+            )
 
 
 #: A target the IK cannot bring the tip closer to than this, within the limits, is refused.
@@ -237,6 +251,16 @@ def check_plan(sc: Scenario) -> None:
 
 def solver_name(sc: Scenario) -> str:
     name = sc.controller.solver
+    if name == "pinv":
+        # Measured (issue 21): on the paper's cube it FAULTs on the tracking error in every
+        # case (0 g and 100 g, open and closed loop, 9-34 s into the cube).
+        raise ScenarioError(
+            'controller.solver = "pinv": the damped pseudoinverse ignores every hard limit, '
+            "so the governor has to scale its steps and the run does not complete a path "
+            "(the paper's cube FAULTs on the tracking error, open or closed loop, 0 or 100 g); "
+            'it is the baseline of `contiq bench qp`. Use "daqp" or "osqp", or '
+            'controller.type = "paper" for the paper\'s own law'
+        )
     try:
         qp.make_solver(name)
     except (ValueError, KeyError, ImportError) as exc:

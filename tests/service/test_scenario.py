@@ -131,16 +131,22 @@ def test_the_backlash_reserve_must_leave_the_sliders_speed() -> None:
 
 
 def test_stale_thresholds_must_allow_for_the_period() -> None:
-    with pytest.raises(ScenarioError, match=r"safety\.stale_hold_ms = 50 ms.*period_ms of 100"):
+    # At 100 ms one frame reaches the estimator per cycle: six to re-sync take 614 ms, more
+    # than the 500 ms after which the loop paused a live tracker as stale.
+    with pytest.raises(ScenarioError, match=r"safety\.stale_fault_ms = 500 ms: at controller"):
         scenario_from_dict({"controller": {"period_ms": 100.0}})
+    with pytest.raises(ScenarioError, match=r"safety\.stale_hold_ms = 25 ms.*31 ms old"):
+        scenario_from_dict({"safety": {"stale_hold_ms": 25.0}})
     sc = scenario_from_dict(
         {
+            **SHORT_POINT,
             "controller": {"period_ms": 100.0},
-            "safety": {"stale_hold_ms": 200.0, "stale_fault_ms": 800.0, "hold_max_ms": 800.0},
+            "safety": {"stale_fault_ms": 800.0, "hold_max_ms": 800.0},
         }
     )
     assert sc.controller.period_ms == 100.0
     scenario_from_dict({"controller": {"period_ms": 100.0, "loop": "open"}})
+    scenario_from_dict({"controller": {"type": "paper", "period_ms": 20.0}})
 
 
 @pytest.mark.parametrize(
@@ -157,3 +163,10 @@ def test_stale_thresholds_must_allow_for_the_period() -> None:
 def test_unreachable_targets_are_refused_before_the_run(data: dict, needle: str) -> None:  # type: ignore[type-arg]
     with pytest.raises(ScenarioError, match=needle):
         scenario_from_dict(data)
+
+
+def test_the_pinv_solver_is_refused_for_runs() -> None:
+    # It cannot complete the cube (FAULT on the tracking error); before, it was accepted.
+    with pytest.raises(ScenarioError, match=r'controller\.solver = "pinv".*bench qp'):
+        scenario_from_dict({"controller": {"solver": "pinv"}})
+    scenario_from_dict({"controller": {"type": "paper", "period_ms": 20.0}})
