@@ -336,6 +336,7 @@ def summarise(
         },
         "cycle_us": {"p50": _pct(st.compute_us, 50), "p99": _pct(st.compute_us, 99)},
         "cycles": st.cycles,
+        "enabled_cycles": st.enabled_cycles,
         "overruns": st.overruns,
         "holds": holds_summary(loop),
         "limited_share": _share(st.enabled_status.get("LIMITED", 0), st.enabled_cycles),

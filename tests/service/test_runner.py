@@ -150,3 +150,14 @@ def test_a_sustained_outlier_burst_is_not_followed_and_escalates() -> None:
     assert s["state"] == "PAUSED"
     assert "tracker outliers" in s["faults"][0]["reason"]
     assert set(s["holds"]["causes"]) == {"tracker outliers"}
+
+
+def test_error_statistics_are_over_the_motion_not_the_paused_stretch() -> None:
+    # The tracker is lost for good at 0.3 s: the loop pauses and the reference runs on while
+    # the robot stands; before, that stretch entered the error statistics.
+    lost = [{"t_s": 0.3, "kind": "tracker_dropout", "duration_s": 100.0}]
+    res = run_scenario(_sc(faults=lost, settle_s=2.0))
+    s = res.summary
+    assert s["state"] == "PAUSED"
+    assert s["cycles"] - s["enabled_cycles"] > 500
+    assert 0 < sum(res.trace.in_window) <= s["enabled_cycles"]
