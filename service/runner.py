@@ -284,8 +284,10 @@ def smoothness(trace: RunTrace, period_s: float) -> dict[str, float]:
     acc = np.linalg.norm(np.diff(p, n=2, axis=0), axis=1) / period_s**2
     jm = mask[3:] & mask[:-3]
     am = mask[2:] & mask[:-2]
-    jerk = jerk[jm] if jm.any() else jerk
-    acc = acc[am] if am.any() else acc
+    jerk = jerk[jm]
+    acc = acc[am]
+    if jerk.size == 0 or acc.size == 0:
+        return {"cmd_jerk_rms_mm_s3": float("nan"), "cmd_accel_max_mm_s2": float("nan")}
     return {
         "cmd_jerk_rms_mm_s3": float(np.sqrt(np.mean(jerk**2))),
         "cmd_accel_max_mm_s2": float(acc.max()),
@@ -313,7 +315,9 @@ def summarise(
     mask = np.asarray(trace.in_window, dtype=bool)
     if trace.t_s:
         err = np.linalg.norm(np.asarray(trace.p_true_mm) - np.asarray(trace.p_d_mm), axis=1)
-        err_w = err[mask] if mask.any() else err
+        # Only the motion proper: with no such cycle (paused during the approach) there is no
+        # statistic, not one over the calibration and the standstill.
+        err_w = err[mask]
     else:
         err_w = np.zeros(0)
     st = loop.stats

@@ -1,6 +1,7 @@
 """contiq run on the simulator: the summary, determinism, faults, the CLI."""
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -161,3 +162,19 @@ def test_error_statistics_are_over_the_motion_not_the_paused_stretch() -> None:
     assert s["state"] == "PAUSED"
     assert s["cycles"] - s["enabled_cycles"] > 500
     assert 0 < sum(res.trace.in_window) <= s["enabled_cycles"]
+
+
+def test_a_run_paused_during_the_approach_has_no_error_statistics() -> None:
+    # Before, with no cycle of the trajectory proper the statistics fell back to every cycle
+    # (the approach and the standstill): 75 mm "mean error" for a cube paused on its approach.
+    data = {
+        "settle_s": 0.3,
+        "trajectory": {
+            "kind": "waypoints",
+            "waypoints_mm": [[20.0, 0.0, 205.0], [20.0, 10.0, 205.0]],
+        },
+        "faults": [{"t_s": 0.2, "kind": "tracker_dropout", "duration_s": 100.0}],
+    }
+    s = run_scenario(scenario_from_dict(data)).summary
+    assert s["state"] == "PAUSED"
+    assert all(math.isnan(v) for v in s["error_mm"]["true"].values())
