@@ -161,6 +161,11 @@ def check_stale_thresholds(sc: Scenario) -> None:
     )
     frame_ms = 1e3 / tracker.rate_hz
     newest_ms = latency_ms + frame_ms
+    if sc.safety.tracker_latency_max_ms <= latency_ms:
+        raise ScenarioError(
+            f"safety.tracker_latency_max_ms = {sc.safety.tracker_latency_max_ms:g} ms is not "
+            f"above the tracker's own latency ({latency_ms:g} ms): every frame would be late"
+        )
     if sc.safety.stale_hold_ms <= newest_ms:
         raise ScenarioError(
             f"safety.stale_hold_ms = {sc.safety.stale_hold_ms:g} ms: a live tracker's newest "

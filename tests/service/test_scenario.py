@@ -137,6 +137,8 @@ def test_stale_thresholds_must_allow_for_the_period() -> None:
         scenario_from_dict({"controller": {"period_ms": 100.0}})
     with pytest.raises(ScenarioError, match=r"safety\.stale_hold_ms = 25 ms.*31 ms old"):
         scenario_from_dict({"safety": {"stale_hold_ms": 25.0}})
+    with pytest.raises(ScenarioError, match=r"safety\.tracker_latency_max_ms = 10 ms"):
+        scenario_from_dict({"safety": {"tracker_latency_max_ms": 10.0}})
     sc = scenario_from_dict(
         {
             **SHORT_POINT,
