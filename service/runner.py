@@ -254,6 +254,18 @@ def _run_on(
         summary["close_error"] = close_error
     # The origin of [[faults]] t_s and of the trace's reference time (clock time, s).
     summary["trajectory_t0_s"] = round(loop.reference_t0_s, 6)
+    if robot is not None:
+        # Faults the run ended before (a FAULT stopped it, or the start pose made the plan
+        # shorter than validated): said, not dropped silently.
+        index = {id(ev): i for i, ev in enumerate(sc.faults)}
+        for ev in pending:
+            summary["warnings"].append(
+                {
+                    "t_s": round(clock.now_s(), 4),
+                    "message": f"faults.{index[id(ev)]} ({ev.kind} at {ev.t_s:g} s) not applied: "
+                    "the run ended before it",
+                }
+            )
     if built.calibration is not None:
         summary["calibration"] = built.calibration
     if auto_hz is not None:

@@ -178,3 +178,15 @@ def test_a_run_paused_during_the_approach_has_no_error_statistics() -> None:
     s = run_scenario(scenario_from_dict(data)).summary
     assert s["state"] == "PAUSED"
     assert all(math.isnan(v) for v in s["error_mm"]["true"].values())
+
+
+def test_a_fault_the_run_ended_before_is_reported() -> None:
+    faults = [
+        {"t_s": 0.3, "kind": "link_loss"},
+        {"t_s": 1.0, "kind": "load", "value": 50.0},
+    ]
+    s = run_scenario(_sc(faults=faults)).summary
+    assert s["state"] == "FAULT"
+    assert [w["message"] for w in s["warnings"]] == [
+        "faults.1 (load at 1 s) not applied: the run ended before it"
+    ]
