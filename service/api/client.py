@@ -19,6 +19,7 @@ server raise :class:`ApiError` with the status and the server's reason.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from collections.abc import Iterator, Sequence
@@ -28,6 +29,7 @@ from typing import Any
 import httpx
 import numpy as np
 from numpy.typing import NDArray
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import ClientConnection, connect
 
 from service.config.serve import TOKEN_ENV
@@ -42,6 +44,17 @@ class ApiError(RuntimeError):
         super().__init__(f"{status}: {detail}")
         self.status = status
         self.detail = detail
+
+
+class MotionError(RuntimeError):
+    """A move that ended other than "done": ``status`` and ``reason`` from the server,
+    ``info`` the whole move."""
+
+    def __init__(self, info: dict[str, Any]) -> None:
+        self.info = info
+        self.status = str(info.get("status"))
+        self.reason = str(info.get("reason", ""))
+        super().__init__(f"move_cp {info.get('id')} {self.status}: {self.reason}")
 
 
 def _raise_for(resp: httpx.Response) -> Any:
@@ -72,13 +85,17 @@ class Motion:
         return self.info
 
     def wait(self, timeout_s: float, *, poll_s: float = POLL_S) -> dict[str, Any]:
-        """Block until the move ends (done, cancelled or interrupted); its final info.
-        Raises TimeoutError if it is still active after ``timeout_s`` (s)."""
+        """Block until the move ends; its final info when it is "done". Raises
+        :class:`MotionError` (with the status and the reason) when it ended any other way
+        (off_goal, cancelled, interrupted), TimeoutError if it is still active or paused
+        after ``timeout_s`` (s)."""
         deadline = time.monotonic() + timeout_s
         while True:
             info = self.status()
-            if info["status"] != "active":
+            if info["status"] == "done":
                 return info
+            if info["status"] not in ("active", "paused"):
+                raise MotionError(info)
             if time.monotonic() >= deadline:
                 raise TimeoutError(f"move_cp {self.id} still active after {timeout_s:g} s")
             time.sleep(poll_s)
@@ -100,20 +117,49 @@ class ServoStream:
             raise ApiError(409, hello["error"])
         self.stream_id = int(hello["stream_id"])
         self.stale_after_s = float(hello["stale_after_s"])
+        self.max_rate_hz = float(hello.get("max_rate_hz", math.inf))
+        self.dropped = 0  # targets the server dropped for coming faster than max_rate_hz
+        self._errors: list[str] = []
+        self._events: list[dict[str, Any]] = []
+        self.closed = False
 
     def send(self, position_mm: Sequence[float] | NDArray[np.float64]) -> None:
-        self.ws.send(json.dumps({"position_mm": [float(x) for x in position_mm]}))
+        """Send one target (mm); raises ApiError once the server has ended the stream."""
+        try:
+            self.ws.send(json.dumps({"position_mm": [float(x) for x in position_mm]}))
+        except ConnectionClosed as exc:
+            self.closed = True
+            raise ApiError(409, f"the servo_cp stream was closed: {exc}") from None
 
-    def errors(self, timeout_s: float = 0.0) -> list[str]:
-        """Error replies received so far (targets the server dropped)."""
-        out: list[str] = []
-        while True:
+    def _read(self, timeout_s: float) -> None:
+        while not self.closed:
             try:
                 msg = json.loads(self.ws.recv(timeout=timeout_s))
             except TimeoutError:
-                return out
+                return
+            except ConnectionClosed as exc:  # the server ended the stream (say why)
+                self.closed = True
+                if exc.rcvd is not None and exc.rcvd.reason:
+                    self._errors.append(f"closed by the server: {exc.rcvd.reason}")
+                return
             if "error" in msg:
-                out.append(str(msg["error"]))
+                self._errors.append(str(msg["error"]))
+            elif "event" in msg:
+                self._events.append(msg["event"])
+            elif "dropped" in msg:
+                self.dropped = int(msg["dropped"])
+
+    def errors(self, timeout_s: float = 0.0) -> list[str]:
+        """Error replies received so far (targets the server refused), and forgets them."""
+        self._read(timeout_s)
+        out, self._errors = self._errors, []
+        return out
+
+    def events(self, timeout_s: float = 0.0) -> list[dict[str, Any]]:
+        """State changes, faults and stream events received so far, and forgets them."""
+        self._read(timeout_s)
+        out, self._events = self._events, []
+        return out
 
     def close(self) -> None:
         self.ws.close()
@@ -241,10 +287,12 @@ class Client:
     def move_point(self, target_mm: Sequence[float], **kw: Any) -> Motion:
         return self.move_cp(kind="point", target_mm=target_mm, **kw)
 
-    def servo_cp(self) -> ServoStream:
+    def servo_cp(self, takeover: bool = False) -> ServoStream:
+        """Open the servo_cp stream (``takeover``: take it from the client holding it)."""
+        path = "/v1/servo_cp?takeover=true" if takeover else "/v1/servo_cp"
         return ServoStream(
             connect(
-                self._ws_url("/v1/servo_cp"),
+                self._ws_url(path),
                 additional_headers=self._headers,
                 open_timeout=5.0,
             )

@@ -17,6 +17,7 @@ Threading contract (docs/api.md):
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
 import math
 import queue
@@ -65,6 +66,8 @@ START_TOLERANCE_MM = 1e-3
 HIST_BIN_US = 1.0
 HIST_MAX_US = 50_000.0
 TRIM_EVERY = 500
+#: How many events (state changes, faults, motion) the service keeps for late readers.
+EVENTS_KEPT = 1000
 
 
 class CommandError(Exception):
@@ -121,6 +124,37 @@ class PlannedMove:
     goal_mm: Array
     a_max_mm_s2: float
     j_max_mm_s3: float
+    v_max_mm_s: float
+    dwell_s: float
+
+
+@dataclass(frozen=True)
+class ServoClaim:
+    """Who holds the servo_cp stream: the stream id, the client (its address) and since
+    when (s, loop clock)."""
+
+    stream_id: int
+    client: str
+    since_s: float
+
+
+def remaining_points(reference: Reference, elapsed_s: float) -> list[Array]:
+    """The end points of the segments of a piecewise ``reference`` not yet finished at
+    ``elapsed_s`` (s since its start), dwells left out: where a paused move still has to
+    go, in order."""
+    infos = getattr(reference, "segment_infos", None)
+    if infos is None:
+        p, _, _ = reference.sample(reference.duration_s)
+        return [np.asarray(p, dtype=float)]
+    out = []
+    for info in infos():
+        if info.t_end_s > elapsed_s + 1e-9 and info.kind != "dwell":
+            p, _, _ = reference.sample(info.t_end_s - 1e-12)
+            out.append(np.asarray(p, dtype=float))
+    if not out:
+        p, _, _ = reference.sample(reference.duration_s)
+        out.append(np.asarray(p, dtype=float))
+    return out
 
 
 def _percentiles(hist: NDArray[np.int64], qs: tuple[float, ...]) -> dict[str, float]:
@@ -184,11 +218,21 @@ class Engine:
         self._mode = "hold"
         self._motion: MotionInfo | None = None
         self._motion_ref: PlannedMove | None = None
+        # A move paused mid-way (by the client or a monitor): its plan and how far it got.
+        self._paused: tuple[PlannedMove, float] | None = None
+        self._settle_until_s = 0.0
+        self._claim: ServoClaim | None = None
+        # State changes, faults and motion events for every open stream and the log.
+        self._events: deque[dict[str, Any]] = deque(maxlen=EVENTS_KEPT)
+        self._event_seq = 0
+        self._history_seen = 0
         self._next_id = 1
         self._stream: StreamReference | None = None
         self._stream_id: int | None = None
         self._stream_open = False
         self._constraints = self._constraints_of(self.params, self.loop.safety)
+        # The configured limits are the ceilings: live tuning may only tighten within them.
+        self.ceilings = self._constraints
         self._constraints_version = 0
         self._gains = self._gains_of()
         self._tuning: deque[TuningEvent] = deque(maxlen=100)
@@ -324,7 +368,9 @@ class Engine:
         except ValueError as exc:  # TrajectoryError names the field
             raise CommandError(422, str(exc)) from None
         goal, _, _ = ref.sample(ref.duration_s)
-        return PlannedMove(req.kind, ref, start, np.asarray(goal, dtype=float), a, j)
+        return PlannedMove(
+            req.kind, ref, start, np.asarray(goal, dtype=float), a, j, v, float(req.dwell_s)
+        )
 
     def _check_points(self, field: str, pts: Array) -> None:
         for i, p in enumerate(pts):
@@ -336,6 +382,7 @@ class Engine:
         """New limit rows from the current limits and ``upd`` (in the caller's thread)."""
         snap = self.snapshot
         cur = snap.constraints
+        self._check_ceilings(upd)
         theta = upd.theta_max_deg or cur.theta_max_deg
         stroke = upd.stroke_max_mm or cur.stroke_max_mm
         speed = upd.motor_speed_max or cur.motor_speed_max
@@ -360,6 +407,29 @@ class Engine:
             safety,
             self._constraints_of(params, safety),
         )
+
+    def _check_ceilings(self, upd: ConstraintsUpdate) -> None:
+        """Live tuning may only tighten: every limit stays at or below the configured one
+        (the scenario's, i.e. what the hardware was set up for). 422 names the limit."""
+        top = self.ceilings
+        pairs: list[tuple[str, list[float] | None, list[float]]] = [
+            ("theta_max_deg", upd.theta_max_deg, top.theta_max_deg),
+            ("stroke_max_mm", upd.stroke_max_mm, top.stroke_max_mm),
+            ("motor_speed_max", upd.motor_speed_max, top.motor_speed_max),
+        ]
+        if upd.max_tracking_error_mm is not None:
+            pairs.append(
+                ("max_tracking_error_mm", [upd.max_tracking_error_mm], [top.max_tracking_error_mm])
+            )
+        for name, values, ceiling in pairs:
+            if values is None:
+                continue
+            for i, (v, c) in enumerate(zip(values, ceiling, strict=True)):
+                if v > c * (1.0 + 1e-12):
+                    where = name if len(ceiling) == 1 else f"{name}[{i}]"
+                    raise CommandError(
+                        422, f"{where}: {v:g} exceeds its ceiling {c:g} (the configured limit)"
+                    )
 
     def constraints_state(self) -> ConstraintsState:
         snap = self.snapshot
@@ -403,6 +473,35 @@ class Engine:
     def tuning_log(self) -> list[TuningEvent]:
         return list(self._tuning)
 
+    # --- events ----------------------------------------------------------------------------
+
+    def events_since(self, seq: int) -> list[dict[str, Any]]:
+        """The events with a sequence number above ``seq`` (oldest first; any thread)."""
+        return [e for e in list(self._events) if e["seq"] > seq]
+
+    @property
+    def last_event_seq(self) -> int:
+        return self._event_seq
+
+    def _event(self, kind: str, **fields: Any) -> None:
+        """Record one event: kept for the streams and ``GET /v1/events``, and one
+        structured line (JSON) in the service's log."""
+        self._event_seq += 1
+        ev = {"seq": self._event_seq, "t_s": round(self._now(), 6), "kind": kind, **fields}
+        self._events.append(ev)
+        level = logging.WARNING if fields.get("state") in ("FAULT", "PAUSED") else logging.INFO
+        log.log(level, "event %s", json.dumps(ev, sort_keys=True))
+
+    def _collect_state_events(self) -> None:
+        history = self.loop.state.history
+        for ev in history[self._history_seen :]:
+            if not ev.refused:
+                self._event("state", state=ev.state.value, reason=ev.reason)
+        # A long-running service must not grow: the engine keeps the events it needs.
+        if len(history) > 2 * EVENTS_KEPT:
+            del history[: len(history) - EVENTS_KEPT]
+        self._history_seen = len(history)
+
     # --- the loop thread -------------------------------------------------------------------
 
     def _run(self) -> None:
@@ -434,6 +533,7 @@ class Engine:
         answers = self._drain()
         rec = self.loop.run_cycle()
         self._after_cycle()
+        self._collect_state_events()
         self._publish(rec)
         self._answer(answers)
         if self.loop.stats.cycles % TRIM_EVERY == 0:
@@ -501,16 +601,18 @@ class Engine:
         self._mode = "hold"
 
     def _end_motion(self, status: str, reason: str = "") -> None:
-        if self._motion is not None and self._motion.status == "active":
+        if self._motion is not None and self._motion.status in ("active", "paused"):
             self._motion = self._motion.model_copy(
                 update={"status": status, "reason": reason, "t_end_s": self._now()}
             )
-            log.info("move_cp %d %s %s", self._motion.id, status, reason)
+            self._event("move_cp", id=self._motion.id, status=status, reason=reason)
+        self._paused = None
 
     def _end_stream(self) -> None:
         self._stream = None
         self._stream_id = None
         self._stream_open = False
+        self._claim = None
 
     def _apply(self, kind: str, payload: Any) -> Any:
         handler = getattr(self, f"_cmd_{kind}", None)
@@ -529,14 +631,21 @@ class Engine:
             self._reattach_after_fault()
         state = self.loop.state.state
         if cmd == "enable" or (cmd == "resume" and before is OperatingState.PAUSED):
-            # Hold where the tip is now, so enabling never moves the robot.
+            # Hold where the tip is now, so enabling never moves the robot; a paused move
+            # then goes on from there.
             self._end_stream()
+            paused = self._paused
             self._hold(self.loop.feedback_tip())
+            if cmd == "resume" and paused is not None:
+                self._resume_move(*paused)
+        elif cmd == "pause" and self._mode == "move":
+            self._suspend_move("paused by the client")
         elif cmd in ("disable", "pause"):
             self._end_motion("interrupted", cmd)
             self._end_stream()
             self._hold(self.loop.feedback_tip())
             self._motion_ref = None
+            self.loop.state.end_busy(self._now())
         elif cmd == "home":
             self._start_home()
         return StateCommandResponse(command=cmd, state=state.value, refused=False, reason=ev.reason)
@@ -562,6 +671,45 @@ class Engine:
         self.loop.reattach(link)
         log.info("actuator link reconnected after a fault")
 
+    def _suspend_move(self, reason: str) -> None:
+        """Pause the move: its deadline stops, the robot holds where it is, and resume goes
+        on through what is left of its path (cancel, disable or a fault ends it)."""
+        mv = self._motion_ref
+        assert mv is not None and self._motion is not None
+        t = self._now()
+        self._paused = (mv, t - self.loop.reference_t0_s)
+        self.loop.state.suspend_busy(t)
+        self._motion = self._motion.model_copy(update={"status": "paused", "reason": reason})
+        self._event("move_cp", id=self._motion.id, status="paused", reason=reason)
+        self.loop.set_reference(HoldReference(self.loop.feedback_tip()))
+        self._mode = "paused"
+        self._motion_ref = None
+
+    def _resume_move(self, mv: PlannedMove, elapsed_s: float) -> None:
+        """Plan what is left of a paused move from where the robot stands (the same limits
+        and dwell, stopping at each remaining point) and start it with a fresh deadline."""
+        start, _, _ = self._setpoint()
+        start = np.asarray(start, dtype=float)
+        pts = remaining_points(mv.reference, elapsed_s)
+        if len(pts) > 1 and float(np.linalg.norm(pts[0] - start)) < 1e-6:
+            pts = pts[1:]
+        v, a, j = mv.v_max_mm_s, mv.a_max_mm_s2, mv.j_max_mm_s3
+        try:
+            if len(pts) == 1:
+                ref: Reference = trajectories.line_trajectory(start, pts[0], v, a, j)
+            else:
+                ref = trajectories.polyline_trajectory(np.asarray(pts), v, a, j, start, mv.dwell_s)
+        except ValueError as exc:  # the robot already stands on what is left
+            self._end_motion("done" if "zero" in str(exc) else "interrupted", str(exc))
+            self.loop.state.end_busy(self._now())
+            return
+        assert self._motion is not None
+        self._paused = None
+        self._begin_move(
+            PlannedMove(mv.kind, ref, start, mv.goal_mm, a, j, v, mv.dwell_s),
+            motion_id=self._motion.id,
+        )
+
     def _start_home(self) -> None:
         home = kinematics.tip_position_chi(self.params, kinematics.rest_configuration(self.params))
         start, _, _ = self._setpoint()
@@ -569,9 +717,9 @@ class Engine:
             self.loop.state.end_busy(self._now(), homed=True)
             return
         ref = trajectories.line_trajectory(start, home, 10.0, 100.0, 1000.0)
-        self._begin_move(PlannedMove("home", ref, start, home, 100.0, 1000.0))
+        self._begin_move(PlannedMove("home", ref, start, home, 100.0, 1000.0, 10.0, 0.0))
 
-    def _begin_move(self, mv: PlannedMove) -> MotionInfo:
+    def _begin_move(self, mv: PlannedMove, motion_id: int | None = None) -> MotionInfo:
         t = self._now()
         self.loop.set_reference(mv.reference, t)
         self.loop.state.begin_busy(
@@ -579,16 +727,20 @@ class Engine:
         )
         self._mode = "move"
         self._motion_ref = mv
+        if motion_id is None:
+            motion_id = self._next_id
+            self._next_id += 1
         self._motion = MotionInfo(
-            id=self._next_id,
+            id=motion_id,
             kind=mv.kind,
             status="active",
             duration_s=float(mv.reference.duration_s),
             t_start_s=t,
             goal_mm=mv.goal_mm.tolist(),
         )
-        self._next_id += 1
-        log.info("move_cp %d %s: %.2f s", self._motion.id, mv.kind, mv.reference.duration_s)
+        self._event(
+            "move_cp", id=motion_id, status="active", duration_s=float(mv.reference.duration_s)
+        )
         return self._motion
 
     def _cmd_move(self, mv: PlannedMove) -> MotionInfo:
@@ -615,6 +767,11 @@ class Engine:
         if self._mode == "move":
             self._end_motion("cancelled", "cancelled by the client")
             self._stop_motion()
+        elif self._mode == "paused":
+            # The robot already holds: the paused move just ends.
+            self._end_motion("cancelled", "cancelled by the client")
+            self._hold(self._setpoint()[0])
+            self.loop.state.end_busy(self._now())
         return self._motion
 
     def _cmd_halt(self, payload: None) -> None:
@@ -625,10 +782,22 @@ class Engine:
             self._end_stream()
             self._stop_motion()
 
-    def _cmd_servo_open(self, payload: None) -> int:
+    def _cmd_servo_open(self, payload: tuple[str, bool]) -> int:
+        client, takeover = payload
         state = self.loop.state.state
         if state is not OperatingState.ENABLED:
             raise CommandError(409, f"servo_cp needs ENABLED, the state is {state.value}")
+        claim = self._claim
+        if self._mode == "servo" and claim is not None:
+            if not takeover:
+                raise CommandError(
+                    409,
+                    f"servo_cp is held by stream {claim.stream_id} ({claim.client}) since "
+                    f"t = {claim.since_s:.3f} s; open with takeover=true to take it over",
+                )
+            self._event("servo_cp", stream=claim.stream_id, status="taken over", by=client)
+            self._end_stream()
+            self._mode = "hold"
         if self._mode != "hold":
             raise CommandError(409, f"busy ({self._mode}): one motion source at a time")
         s = self.settings
@@ -648,7 +817,8 @@ class Engine:
         self._stream_open = True
         self._mode = "servo"
         self._motion_ref = None
-        log.info("servo_cp stream %d opened", self._stream_id)
+        self._claim = ServoClaim(self._stream_id, client, self._now())
+        self._event("servo_cp", stream=self._stream_id, status="opened", client=client)
         return self._stream_id
 
     def _cmd_servo_target(self, payload: tuple[int, Array]) -> None:
@@ -667,7 +837,12 @@ class Engine:
         if sid == self._stream_id:
             # The stream goes stale after servo_stale_s and the reference comes to rest.
             self._stream_open = False
-            log.info("servo_cp stream %d closed", sid)
+            self._event("servo_cp", stream=sid, status="closed")
+
+    def stream_holder(self, sid: int) -> bool:
+        """Whether stream ``sid`` still holds servo_cp (any thread)."""
+        claim = self._claim
+        return claim is not None and claim.stream_id == sid
 
     def _cmd_constraints(self, plan: PlannedConstraints) -> ConstraintsState:
         t = self._now()
@@ -763,9 +938,18 @@ class Engine:
 
     def _after_cycle(self) -> None:
         state = self.loop.state.state
-        if self._mode in ("move", "stopping", "servo") and state is not OperatingState.ENABLED:
+        moving = ("move", "settling", "stopping", "servo", "paused")
+        if self._mode == "move" and state is OperatingState.PAUSED:
+            # A monitor paused the robot (the tracker was lost for a while): the move waits.
+            self._suspend_move(self.loop.state.history[-1].reason)
+            return
+        if (
+            self._mode in moving and state not in (OperatingState.ENABLED, OperatingState.PAUSED)
+        ) or (self._mode in ("settling", "stopping", "servo") and state is OperatingState.PAUSED):
             why = self.loop.state.fault_reason or state.value
             self._end_motion("interrupted", why)
+            if self._claim is not None:
+                self._event("servo_cp", stream=self._claim.stream_id, status="ended", reason=why)
             self._end_stream()
             # Nothing moves outside ENABLED: the setpoint should say so too.
             self._hold(self.loop.feedback_tip())
@@ -774,12 +958,26 @@ class Engine:
                 self.loop.state.end_busy(self._now())
             return
         if self._mode == "move" and self.loop.reference_done:
+            # The reference is at the goal; the move is done when the tip is too.
+            self._mode = "settling"
+            self._settle_until_s = self._now() + self.settings.settle_timeout_s
+        if self._mode == "settling":
             mv = self._motion_ref
             assert mv is not None
-            self._end_motion("done")
-            self.loop.state.end_busy(self._now(), homed=True if mv.kind == "home" else None)
-            self._hold(mv.goal_mm)
-            self._motion_ref = None
+            off = float(np.linalg.norm(self.loop.feedback_tip() - mv.goal_mm))
+            tol = self.settings.goal_tolerance_mm
+            if off <= tol or self._now() >= self._settle_until_s:
+                if off <= tol:
+                    self._end_motion("done", f"{off:.3f} mm from the goal (tolerance {tol:g} mm)")
+                else:
+                    self._end_motion(
+                        "off_goal",
+                        f"ended {off:.3f} mm from its goal (tolerance {tol:g} mm) after "
+                        f"{self.settings.settle_timeout_s:g} s of settling",
+                    )
+                self.loop.state.end_busy(self._now(), homed=True if mv.kind == "home" else None)
+                self._hold(mv.goal_mm)
+                self._motion_ref = None
         elif self._mode == "stopping" and self.loop.reference_done:
             p, _, _ = self._setpoint()
             self.loop.state.end_busy(self._now())
@@ -787,13 +985,19 @@ class Engine:
             self._motion_ref = None
         elif self._mode == "servo" and self._stream is not None:
             last = self._stream.last
+            released = self._stream_open and last.status == "stale" and self._stream.at_rest
             if last.status == "error" or (not self._stream_open and self._stream.at_rest):
+                self._end_stream()
+                self._hold(last.p_mm)
+            elif released and self._claim is not None:
+                # A stream that sent nothing for servo_stale_s gives up its claim.
+                self._event("servo_cp", stream=self._claim.stream_id, status="released (stale)")
                 self._end_stream()
                 self._hold(last.p_mm)
 
     def _publish(self, rec: CycleRecord) -> None:
         sm = self.loop.state
-        if self._mode == "move" and self._motion is not None:
+        if self._mode in ("move", "settling", "paused") and self._motion is not None:
             goal = np.asarray(self._motion.goal_mm, dtype=float)
         elif self._mode == "servo" and self._stream is not None:
             goal = self._stream.smoother.target_mm

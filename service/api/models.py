@@ -10,7 +10,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from service.control.state import StateCommand
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Strict numbers: a JSON number (int or float), never a string or a boolean ("1" is not a
+# coordinate); applied to every field of a request that can move the robot or change a limit.
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 Point = Annotated[list[Finite], Field(min_length=3, max_length=3)]
 MAX_WAYPOINTS = 1000
 
@@ -69,9 +71,9 @@ class MoveLimits(_Request):
     """Cartesian limits of a move: ``v_max_mm_s`` (mm/s), ``a_max_mm_s2`` (mm/s²),
     ``j_max_mm_s3`` (mm/s³); the server refuses limits above its own maxima."""
 
-    v_max_mm_s: float = Field(10.0, gt=0.0, le=500.0, allow_inf_nan=False)
-    a_max_mm_s2: float = Field(100.0, gt=0.0, le=1e5, allow_inf_nan=False)
-    j_max_mm_s3: float = Field(1000.0, gt=0.0, le=1e7, allow_inf_nan=False)
+    v_max_mm_s: float = Field(10.0, gt=0.0, le=500.0, allow_inf_nan=False, strict=True)
+    a_max_mm_s2: float = Field(100.0, gt=0.0, le=1e5, allow_inf_nan=False, strict=True)
+    j_max_mm_s3: float = Field(1000.0, gt=0.0, le=1e7, allow_inf_nan=False, strict=True)
 
 
 class MoveCpRequest(_Request):
@@ -85,16 +87,19 @@ class MoveCpRequest(_Request):
     waypoints_mm: Annotated[list[Point], Field(min_length=1, max_length=MAX_WAYPOINTS)] | None = (
         None
     )
-    edge_mm: float = Field(80.0, gt=0.0, le=500.0, allow_inf_nan=False)
+    edge_mm: float = Field(80.0, gt=0.0, le=500.0, allow_inf_nan=False, strict=True)
     center_mm: Point | None = None
-    order: Annotated[list[int], Field(max_length=64)] | None = None
-    dwell_s: float = Field(0.0, ge=0.0, le=60.0, allow_inf_nan=False)
+    order: Annotated[list[Annotated[int, Field(strict=True)]], Field(max_length=64)] | None = None
+    dwell_s: float = Field(0.0, ge=0.0, le=60.0, allow_inf_nan=False, strict=True)
     limits: MoveLimits = Field(default_factory=MoveLimits)
 
 
 class MotionInfo(BaseModel):
-    """One move: ``status`` "active", "done", "cancelled", "interrupted" (paused, disabled
-    or faulted while moving) or "refused"; times in s on the loop clock."""
+    """One move: ``status`` "active", "paused" (it waits for resume; its deadline does not
+    run), "done" (the tip within serve.goal_tolerance_mm of the goal), "off_goal" (the
+    reference ended but the tip did not reach the goal within serve.settle_timeout_s: the
+    reason says how far), "cancelled" or "interrupted" (disabled, faulted, or a stream or
+    stop was paused); ``reason`` says why; times in s on the loop clock."""
 
     id: int
     kind: str
@@ -127,8 +132,8 @@ class ConstraintsState(Constraints):
     version: int
 
 
-Angle = Annotated[float, Field(gt=0.0, le=179.0, allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]
+Angle = Annotated[float, Field(gt=0.0, le=179.0, allow_inf_nan=False, strict=True)]
+Positive = Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False, strict=True)]
 
 
 class ConstraintsUpdate(_Request):
@@ -138,7 +143,9 @@ class ConstraintsUpdate(_Request):
     theta_max_deg: Annotated[list[Angle], Field(min_length=2, max_length=2)] | None = None
     stroke_max_mm: Annotated[list[Positive], Field(min_length=2, max_length=2)] | None = None
     motor_speed_max: Annotated[list[Positive], Field(min_length=6, max_length=6)] | None = None
-    max_tracking_error_mm: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False)
+    max_tracking_error_mm: float | None = Field(
+        None, gt=0.0, le=1000.0, allow_inf_nan=False, strict=True
+    )
 
 
 class Gains(BaseModel):
@@ -156,15 +163,17 @@ class GainsUpdate(_Request):
     """Any subset of the gains of the running controller; each must be finite and > 0
     (``smoothing`` ≥ 0). A gain of the other controller type is refused."""
 
-    gain_1_s: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False)
-    max_correction_mm_s: float | None = Field(None, gt=0.0, le=500.0, allow_inf_nan=False)
-    damping: float | None = Field(None, gt=0.0, le=1e6, allow_inf_nan=False)
-    smoothing: float | None = Field(None, ge=0.0, le=1e6, allow_inf_nan=False)
-    task_weight: float | None = Field(None, gt=0.0, le=1e6, allow_inf_nan=False)
-    v_lim_mm_s: float | None = Field(None, gt=0.0, le=500.0, allow_inf_nan=False)
-    threshold_mm: float | None = Field(None, gt=0.0, le=100.0, allow_inf_nan=False)
-    pinv_damping: float | None = Field(None, gt=0.0, le=1e6, allow_inf_nan=False)
-    pinv_epsilon: float | None = Field(None, gt=0.0, le=1e6, allow_inf_nan=False)
+    gain_1_s: float | None = Field(None, gt=0.0, le=1000.0, allow_inf_nan=False, strict=True)
+    max_correction_mm_s: float | None = Field(
+        None, gt=0.0, le=500.0, allow_inf_nan=False, strict=True
+    )
+    damping: float | None = Field(None, gt=0.0, le=1e6, allow_inf_nan=False, strict=True)
+    smoothing: float | None = Field(None, ge=0.0, le=1e6, allow_inf_nan=False, strict=True)
+    task_weight: float | None = Field(None, gt=0.0, le=1e6, allow_inf_nan=False, strict=True)
+    v_lim_mm_s: float | None = Field(None, gt=0.0, le=500.0, allow_inf_nan=False, strict=True)
+    threshold_mm: float | None = Field(None, gt=0.0, le=100.0, allow_inf_nan=False, strict=True)
+    pinv_damping: float | None = Field(None, gt=0.0, le=1e6, allow_inf_nan=False, strict=True)
+    pinv_epsilon: float | None = Field(None, gt=0.0, le=1e6, allow_inf_nan=False, strict=True)
 
     def given(self) -> dict[str, float]:
         return {k: float(v) for k, v in self.model_dump().items() if v is not None}
@@ -189,6 +198,7 @@ class Stats(BaseModel):
     cycle_us: dict[str, float]
     servo_targets_received: int
     servo_targets_rejected: int
+    servo_targets_dropped: int = 0
     commands_applied: int
 
 

@@ -25,11 +25,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import swagger_ui_bundle
 import uvicorn
 from fastapi import FastAPI, HTTPException, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 from pydantic import ValidationError
 
 import kinematics
@@ -67,6 +70,9 @@ ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
 
 #: Paths anyone on the host may read: the API description and a liveness probe.
 OPEN_PATHS = frozenset({"/openapi.json", "/docs", "/docs/oauth2-redirect", "/v1/health"})
+#: Where the API page's own JavaScript and CSS are served from (swagger-ui-bundle, installed
+#: with the package): the page works on a lab network with no route to the internet.
+DOCS_ASSETS = "/docs-assets"
 #: WebSocket paths that only read.
 READ_ONLY_WS = frozenset({"/v1/telemetry"})
 COMMAND_TIMEOUT_S = 2.0
@@ -101,7 +107,7 @@ class Guard:
 
     def _needs_token(self, scope: Scope) -> bool:
         path = scope["path"]
-        if path in OPEN_PATHS:
+        if path in OPEN_PATHS or path.startswith(DOCS_ASSETS + "/"):
             return False
         if scope["type"] == "websocket":
             return not (self.read_open and path in READ_ONLY_WS)
@@ -178,6 +184,7 @@ class ApiCounters:
     """Counted on the event loop's thread only."""
 
     servo_rejected: int = 0
+    servo_dropped: int = 0
     telemetry_clients: int = 0
 
 
@@ -260,8 +267,21 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
         description="CRTK-named control of a two-segment continuum manipulator (docs/api.md).",
         lifespan=lifespan,
         redoc_url=None,
+        docs_url=None,
         responses=ERRORS,
     )
+    app.mount(DOCS_ASSETS, StaticFiles(directory=swagger_ui_bundle.swagger_ui_path), "docs")
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        """The interactive API page, with every asset from this server (no CDN)."""
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json",
+            title="contiq control service",
+            swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_ASSETS}/favicon-32x32.png",
+        )
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -386,19 +406,33 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
     async def stats() -> Stats:
         st = engine.stats()
         return st.model_copy(
-            update={"servo_targets_rejected": st.servo_targets_rejected + counters.servo_rejected}
+            update={
+                "servo_targets_rejected": st.servo_targets_rejected + counters.servo_rejected,
+                "servo_targets_dropped": counters.servo_dropped,
+            }
         )
 
+    @app.get("/v1/events")
+    async def events(since: int = Query(0, ge=0)) -> list[dict[str, Any]]:
+        """State changes, faults, move and stream events after sequence number ``since``
+        (the newest EVENTS_KEPT are kept)."""
+        return engine.events_since(since)
+
     @app.websocket("/v1/servo_cp")
-    async def servo_cp(ws: WebSocket) -> None:
+    async def servo_cp(ws: WebSocket, takeover: bool = Query(False)) -> None:
         """Streamed targets: text frames ``{"position_mm": [x, y, z]}``; the reference
-        follows through the online Ruckig smoother; silence longer than servo_stale_s
-        brings it to rest. Errors come back as ``{"error": ...}`` and the target is
-        dropped (never applied)."""
+        follows through the online Ruckig smoother. One client holds the stream: a second
+        one is refused (4409, naming the holder) unless it opens with ``takeover=true``;
+        a stream silent for servo_stale_s comes to rest and gives up its claim. Targets
+        faster than ``servo_max_rate_hz`` are dropped and counted. Errors come back as
+        ``{"error": ...}`` (the target is never applied); every state change and fault as
+        ``{"event": {...}}``."""
         await ws.accept()
+        peer = f"{ws.client.host}:{ws.client.port}" if ws.client else "unknown"
         try:
             sid: int = await asyncio.wait_for(
-                asyncio.wrap_future(engine.submit("servo_open", None)), COMMAND_TIMEOUT_S
+                asyncio.wrap_future(engine.submit("servo_open", (peer, takeover))),
+                COMMAND_TIMEOUT_S,
             )
         except CommandError as exc:
             await ws.send_json({"error": exc.reason})
@@ -407,7 +441,20 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
         except TimeoutError:
             await ws.close(1011, "the servo loop did not answer")
             return
-        await ws.send_json({"stream_id": sid, "stale_after_s": settings.servo_stale_s})
+        await ws.send_json(
+            {
+                "stream_id": sid,
+                "stale_after_s": settings.servo_stale_s,
+                "max_rate_hz": settings.servo_max_rate_hz,
+            }
+        )
+        events = asyncio.create_task(_forward_events(ws, engine, engine.last_event_seq))
+        min_interval = 1.0 / settings.servo_max_rate_hz
+        aio = asyncio.get_running_loop()
+        t_last = -math.inf
+        dropped = 0
+        reported = 0
+        t_report = aio.time()
         try:
             while True:
                 msg = await ws.receive()
@@ -415,17 +462,36 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
                     break
                 raw = msg.get("text")
                 if raw is None:
-                    data = msg.get("bytes") or b""
-                    raw = data.decode("utf-8", errors="replace")
+                    counters.servo_rejected += 1
+                    await ws.send_json({"error": "binary frames are not targets: send text"})
+                    continue
+                now = aio.time()
+                if now - t_last < min_interval:
+                    # Faster than the stream's rate: dropped (never applied), counted.
+                    dropped += 1
+                    counters.servo_dropped += 1
+                    if now - t_report >= 1.0 and dropped > reported:
+                        reported = dropped
+                        t_report = now
+                        await ws.send_json(
+                            {"dropped": dropped, "max_rate_hz": settings.servo_max_rate_hz}
+                        )
+                    continue
+                if not engine.stream_holder(sid):
+                    await ws.send_json({"error": f"stream {sid} no longer holds servo_cp"})
+                    await ws.close(WS_REFUSED, "released")
+                    break
                 error = _servo_error(engine, raw)
                 if error is not None:
                     counters.servo_rejected += 1
                     await ws.send_json({"error": error})
                     continue
+                t_last = now
                 engine.post("servo_target", (sid, np.asarray(json.loads(raw)["position_mm"])))
         except WebSocketDisconnect:
             pass
         finally:
+            events.cancel()
             engine.post("servo_close", sid)
 
     @app.websocket("/v1/telemetry")
@@ -447,8 +513,12 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
         period = 1.0 / rate_hz
         t_next = loop.time()
         last = -1
+        seq = engine.last_event_seq
         try:
             while True:
+                for ev in engine.events_since(seq):
+                    seq = ev["seq"]
+                    await ws.send_text(json.dumps({"event": ev}))
                 snap = engine.snapshot
                 if snap.record.cycle != last:
                     last = snap.record.cycle
@@ -465,6 +535,20 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
     guard: ASGIApp = Guard(app, token, settings.read_open, settings.max_body_bytes)
     guard.fastapi = app  # type: ignore[attr-defined]
     return guard
+
+
+async def _forward_events(ws: WebSocket, engine: Engine, seq: int) -> None:
+    """Send every new event (state changes, faults, motion) to ``ws`` as it happens."""
+    try:
+        while True:
+            for ev in engine.events_since(seq):
+                seq = ev["seq"]
+                await ws.send_text(json.dumps({"event": ev}))
+            await asyncio.sleep(0.02)
+    except asyncio.CancelledError:
+        raise
+    except Exception as exc:  # the client went away: the receive loop ends the stream
+        log.debug("servo_cp events: %s", exc)
 
 
 def _last_meas(engine: Engine) -> list[float] | None:

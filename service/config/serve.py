@@ -41,6 +41,10 @@ class ServeSettings(BaseModel):
     built-in simulator); ``plant_rate_hz`` (Hz) how often the simulator is stepped to the
     wall clock; ``move_timeout_margin_s`` (s) how far past its
     planned duration a move may run before the state machine faults;
+    ``goal_tolerance_mm`` (mm): a move is "done" when the tip is this close to its goal
+    within ``settle_timeout_s`` (s) of the reference's end, else it ends "off_goal" with the
+    distance; ``servo_max_rate_hz`` (Hz): streamed targets faster than this are dropped and
+    counted;
     ``switch_interval_s`` (s) the interpreter's thread switch interval (shorter than the
     servo period, so the API threads cannot hold the loop off for long)."""
 
@@ -65,6 +69,9 @@ class ServeSettings(BaseModel):
     telemetry_max_hz: float = Field(100.0, gt=0.0, le=1000.0)
     plant_rate_hz: float = Field(1000.0, ge=10.0, le=10000.0)
     move_timeout_margin_s: float = Field(10.0, gt=0.0, le=3600.0)
+    goal_tolerance_mm: float = Field(0.5, gt=0.0, le=50.0)
+    settle_timeout_s: float = Field(2.0, gt=0.0, le=60.0)
+    servo_max_rate_hz: float = Field(250.0, gt=0.0, le=10000.0)
     switch_interval_s: float = Field(0.0005, ge=1e-5, le=0.01)
 
     @field_validator("token")
@@ -89,7 +96,14 @@ def resolve_token(settings: ServeSettings, env: dict[str, str] | None = None) ->
     environ = os.environ if env is None else env
     from_env = environ.get(TOKEN_ENV)
     if from_env:
-        ServeSettings(token=from_env)  # same rules as the config's
+        try:
+            ServeSettings(token=from_env)  # same rules as the config's
+        except ValidationError:
+            # Say what is wrong, never what the token is.
+            raise ScenarioError(
+                f"{TOKEN_ENV}: a token must be at least {MIN_TOKEN_CHARS} printable "
+                "characters without spaces"
+            ) from None
         return from_env, "environment"
     if settings.token is not None:
         return settings.token, "config"
@@ -108,7 +122,9 @@ def serve_config_from_dict(
         settings = ServeSettings.model_validate(serve)
     except ValidationError as exc:
         lines = [
-            f"serve.{'.'.join(str(p) for p in e['loc'])}: {e['msg']} (got {e.get('input')!r})"
+            f"serve.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
+            # A presented token is never printed, not even a wrong one.
+            + ("" if e["loc"][:1] == ("token",) else f" (got {e.get('input')!r})")
             for e in exc.errors()
         ]
         raise ScenarioError(f"{source}: invalid config:\n  " + "\n  ".join(lines)) from None
@@ -118,7 +134,14 @@ def serve_config_from_dict(
 def load_serve_config(
     path: str | Path | None, overrides: list[str] | None = None
 ) -> tuple[Scenario, ServeSettings]:
-    """Read ``path`` (or the defaults when ``None``), apply ``a.b=v`` overrides, validate."""
+    """Read ``path`` (or the defaults when ``None``), apply ``a.b=v`` overrides, validate.
+    The token is refused as an override: a command line shows in ``ps``."""
+    for item in overrides or []:
+        if item.partition("=")[0].strip() == "serve.token":
+            raise ScenarioError(
+                f"serve.token: not accepted on the command line (it would show in ps); set "
+                f"{TOKEN_ENV} or put it in the config file"
+            )
     data: dict[str, Any] = {}
     source = "defaults"
     if path is not None:

@@ -68,6 +68,7 @@ class StateMachine:
     fault_reason: str | None = None
     history: list[StateEvent] = field(default_factory=list)
     _busy_deadline_s: float | None = None
+    _busy_left_s: float | None = None
     _busy_what: str = ""
 
     @property
@@ -131,8 +132,21 @@ class StateMachine:
     def end_busy(self, t_s: float, *, homed: bool | None = None) -> None:
         self.busy = False
         self._busy_deadline_s = None
+        self._busy_left_s = None
         if homed is not None:
             self.homed = homed
+
+    def suspend_busy(self, t_s: float) -> None:
+        """Stop the clock of the transitional action (a paused move): its deadline does not
+        run while suspended; :meth:`resume_busy` restarts it with the time that was left."""
+        if self._busy_deadline_s is not None:
+            self._busy_left_s = max(self._busy_deadline_s - t_s, 0.0)
+            self._busy_deadline_s = None
+
+    def resume_busy(self, t_s: float) -> None:
+        if self.busy and self._busy_deadline_s is None and self._busy_left_s is not None:
+            self._busy_deadline_s = t_s + self._busy_left_s
+        self._busy_left_s = None
 
     def tick(self, t_s: float) -> StateEvent | None:
         """Enforce the deadline of a transitional action: overdue → FAULT."""

@@ -14,7 +14,6 @@ from service.config.serve import ServeSettings, load_serve_config, resolve_token
     "override, field",
     [
         ("serve.port=70000", "serve.port"),
-        ("serve.token='short'", "serve.token"),
         ("serve.workspace_radius_mm=-1", "serve.workspace_radius_mm"),
         ("serve.unknown=1", "serve.unknown"),
         ("serve.plant='hardware'", "serve.plant"),
@@ -52,3 +51,19 @@ def test_token_sources() -> None:
     assert resolve_token(ServeSettings(), {})[0] != generated
     with pytest.raises(ValueError, match="16"):
         resolve_token(ServeSettings(), {"CONTIQ_TOKEN": "weak"})
+
+
+def test_the_token_is_refused_on_the_command_line_and_never_echoed(tmp_path: Path) -> None:
+    secret = "s3cret-token-on-the-command-line"
+    with pytest.raises(ScenarioError, match="not accepted on the command line") as exc:
+        load_serve_config(None, [f"serve.token='{secret}'"])
+    assert secret not in str(exc.value)
+    # A token too short, from the config or the environment: named, never printed.
+    cfg = tmp_path / "weak.toml"
+    cfg.write_text('[serve]\ntoken = "weak-secret"\n', encoding="utf-8")
+    with pytest.raises(ScenarioError, match=r"serve\.token") as exc:
+        load_serve_config(cfg)
+    assert "weak-secret" not in str(exc.value)
+    with pytest.raises(ScenarioError, match="CONTIQ_TOKEN") as exc:
+        resolve_token(ServeSettings(), {"CONTIQ_TOKEN": "weak secret"})
+    assert "weak secret" not in str(exc.value)

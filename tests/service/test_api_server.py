@@ -13,7 +13,7 @@ import pytest
 from api_harness import ServerProcess, start_server
 from websockets.sync.client import connect
 
-from service.api.client import ApiError, Client
+from service.api.client import ApiError, Client, MotionError
 
 
 @pytest.fixture(scope="module")
@@ -114,7 +114,9 @@ def test_cancel_brakes_the_move_and_holds(client: Client) -> None:
     assert 0.1 < stopped[2] - p0[2] < 10.0  # it moved, and stopped well short of the goal
     time.sleep(0.2)
     assert np.allclose(client.setpoint_cp(), stopped, atol=1e-9)
-    assert motion.wait(timeout_s=1.0)["status"] == "cancelled"
+    with pytest.raises(MotionError) as ended:
+        motion.wait(timeout_s=1.0)  # the client tells the truth: the move did not finish
+    assert ended.value.status == "cancelled" and "cancelled by the client" in ended.value.reason
     # Nothing to cancel now: the answer is the last move, unchanged.
     assert client.post("/v1/move_cp/cancel", None)["status"] == "cancelled"
 

@@ -27,5 +27,7 @@ def test_signal_stops_motion_and_exits_0(tmp_path: Path, sig: int) -> None:
         rc = server.stop(sig)
     out = server.output()
     assert rc == 0, out
-    assert "move_cp 1 cancelled service stopping" in out
+    # The log has one structured line per event: the move braked by the shutdown.
+    assert '"id": 1, "kind": "move_cp", "reason": "service stopping"' in out
+    assert '"status": "cancelled"' in out
     assert out.rstrip().endswith("contiq serve: stopped")

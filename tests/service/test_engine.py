@@ -106,7 +106,7 @@ def test_run_and_the_service_send_the_same_motor_commands() -> None:
 def engine_plan(ref: Any, start: Any, goal: Any, a: float, j: float) -> Any:
     from service.api.engine import PlannedMove
 
-    return PlannedMove("cube", ref, np.asarray(start), np.asarray(goal), a, j)
+    return PlannedMove("cube", ref, np.asarray(start), np.asarray(goal), a, j, 10.0, 0.0)
 
 
 def test_the_service_applies_the_scenario_actuation_compensation() -> None:
@@ -159,7 +159,7 @@ def test_tightened_constraints_reach_the_qp_and_the_check_and_hold_in_motion() -
     engine = lockstep_engine(small_scenario())
     step(engine, 50)
     answer(engine, engine.submit("state", "enable"))
-    speed = [2.0, 20.0, 1.0, 1.0, 1.0, 1.0]
+    speed = [0.5, 20.0, 1.0, 1.0, 1.0, 1.0]
     plan = engine.plan_constraints(
         ConstraintsUpdate(theta_max_deg=[20.0, 30.0], motor_speed_max=speed)
     )
