@@ -181,9 +181,10 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as d:
         idle = run(args.period_ms, args.duration, False, Path(d))
         loaded = run(args.period_ms, args.duration, True, Path(d))
+    failed = failures({"idle": idle, "API load": loaded})
     if args.json:
-        print(json.dumps({"idle": idle, "load": loaded}, indent=2))
-        return 0
+        print(json.dumps({"idle": idle, "load": loaded, "failed": failed}, indent=2))
+        return 1 if failed else 0
     for name, r in (("idle", idle), ("API load", loaded)):
         s = r["stats"]
         print(
@@ -200,7 +201,21 @@ def main() -> int:
     )
     sv = loaded["servo"]
     print(f"servo_cp: {sv['sent']} sent, {sv['received']} received, {sv['rejected']} rejected")
-    return 0
+    for why in failed:
+        print(f"FAILED: {why}")
+    return 1 if failed else 0
+
+
+def failures(runs: dict[str, dict[str, Any]]) -> list[str]:
+    """A benchmark run that did not end as planned (ENABLED, the server exiting 0) is a
+    failed run, whatever its timing figures say."""
+    out = []
+    for name, r in runs.items():
+        if r.get("state") != "ENABLED":
+            out.append(f"{name}: the run ended {r.get('state')}, not ENABLED")
+        if r.get("exit_code") != 0:
+            out.append(f"{name}: the server exited {r.get('exit_code')}")
+    return out
 
 
 if __name__ == "__main__":

@@ -52,12 +52,14 @@ class VegaEmulatorParams:
     pose of the base marker in the camera frame (mm). The defaults are exactly representable
     in the TX format (quaternion to 10⁻⁴, position to 10⁻² mm), so reporting the pose costs
     no accuracy. ``marker_rms_mm`` the fit error reported with it; ``freeze_tag`` the
-    firmware tag VER reports."""
+    firmware tag VER reports; ``max_clients`` connections served at once (a real Vega
+    takes a few; more are closed at once, so a flood of connections costs no threads)."""
 
     camera_from_marker_quat: tuple[float, float, float, float] = (0.6, 0.0, 0.8, 0.0)
     camera_from_marker_mm: tuple[float, float, float] = (35.0, -20.0, -1450.0)
     marker_rms_mm: float = 0.08
     freeze_tag: str = "Polaris Vega 008"
+    max_clients: int = 8
 
     def __post_init__(self) -> None:
         q = np.asarray(self.camera_from_marker_quat, dtype=float)
@@ -112,6 +114,7 @@ class VegaEmulator:
         self._marker_visible = True
         self.commands: dict[str, int] = {}
         self.errors = 0
+        self.refused = 0  # connections closed at once: max_clients were being served
         self._srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._srv.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._srv.bind((host, port))
@@ -161,11 +164,17 @@ class VegaEmulator:
                 continue
             except OSError:
                 return
+            if len(self._conns) >= self.params.max_clients:
+                self.refused += 1
+                conn.close()
+                continue
             conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             conn.settimeout(0.1)
             self._conns.append(conn)
             t = threading.Thread(target=self._serve, args=(conn,), daemon=True)
             t.start()
+            # Finished threads are dropped, so a long run of short connections does not grow.
+            self._threads = [th for th in self._threads if th.is_alive()]
             self._threads.append(t)
 
     def _serve(self, conn: socket.socket) -> None:

@@ -66,6 +66,8 @@ START_TOLERANCE_MM = 1e-3
 HIST_BIN_US = 1.0
 HIST_MAX_US = 50_000.0
 TRIM_EVERY = 500
+#: Spacing (mm) of the points along a planned path that are checked for reachability.
+REACH_STEP_MM = 2.0
 #: How many events (state changes, faults, motion) the service keeps for late readers.
 EVENTS_KEPT = 1000
 
@@ -367,10 +369,37 @@ class Engine:
                 )
         except ValueError as exc:  # TrajectoryError names the field
             raise CommandError(422, str(exc)) from None
+        self._check_reachable(ref, self.snapshot.record.chi)
         goal, _, _ = ref.sample(ref.duration_s)
         return PlannedMove(
             req.kind, ref, start, np.asarray(goal, dtype=float), a, j, v, float(req.dwell_s)
         )
+
+    def _check_reachable(self, ref: Reference, chi0: Array) -> None:
+        """Refuse (422) a path that leaves what the limits in force can reach: along the
+        whole reference, every REACH_STEP_MM, the tip must be reachable by a configuration
+        inside every joint and stroke limit (IK projected onto them, warm-started from the
+        previous point) to within serve.goal_tolerance_mm."""
+        n = max(2, math.ceil(ref.duration_s * self.settings.max_speed_mm_s / REACH_STEP_MM))
+        chi = np.asarray(chi0, dtype=float)
+        tol = self.settings.goal_tolerance_mm
+        prev: Array | None = None
+        for t in np.linspace(0.0, ref.duration_s, n + 1):
+            p = np.asarray(ref.sample(float(t))[0], dtype=float)
+            if prev is not None and float(np.linalg.norm(p - prev)) < 0.5 * REACH_STEP_MM:
+                continue
+            prev = p
+            res = kinematics.solve_ik(
+                self.params, p, chi, tol_mm=1e-3, max_iter=100, n_sides=self.n_sides
+            )
+            if res.residual_mm > tol:
+                raise CommandError(
+                    422,
+                    f"unreachable: the path at t = {t:.2f} s ({np.round(p, 2).tolist()} mm) "
+                    f"is {res.residual_mm:.2f} mm beyond what the joint and stroke limits in "
+                    f"force reach (tolerance {tol:g} mm)",
+                )
+            chi = res.chi
 
     def _check_points(self, field: str, pts: Array) -> None:
         for i, p in enumerate(pts):

@@ -99,11 +99,19 @@ class Guard:
     ``max_body_bytes`` → 413: a declared Content-Length is refused at once, a chunked body
     is buffered only up to the limit."""
 
-    def __init__(self, app: ASGIApp, token: str, read_open: bool, max_body_bytes: int) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        token: str,
+        read_open: bool,
+        max_body_bytes: int,
+        body_timeout_s: float,
+    ) -> None:
         self.app = app
         self._token = token.encode()
         self.read_open = read_open
         self.max_body_bytes = max_body_bytes
+        self.body_timeout_s = body_timeout_s
 
     def _needs_token(self, scope: Scope) -> bool:
         path = scope["path"]
@@ -148,11 +156,21 @@ class Guard:
                 if n > self.max_body_bytes:
                     await _respond(send, 413, f"body of {n} bytes > {self.max_body_bytes}")
                     return
-            elif scope.get("method") in ("POST", "PUT", "PATCH"):
+            if scope.get("method") in ("POST", "PUT", "PATCH"):
+                # The whole body is read here, with a deadline: a client that stops half
+                # way through (a slow upload) gets 408 and holds nothing of the service.
                 body = bytearray()
                 more = True
+                deadline = asyncio.get_running_loop().time() + self.body_timeout_s
                 while more:
-                    msg = await receive()
+                    left = deadline - asyncio.get_running_loop().time()
+                    try:
+                        msg = await asyncio.wait_for(receive(), max(left, 0.0))
+                    except TimeoutError:
+                        await _respond(
+                            send, 408, f"request body not received within {self.body_timeout_s:g} s"
+                        )
+                        return
                     if msg["type"] != "http.request":
                         return
                     body += msg.get("body", b"")
@@ -532,7 +550,9 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
         finally:
             counters.telemetry_clients -= 1
 
-    guard: ASGIApp = Guard(app, token, settings.read_open, settings.max_body_bytes)
+    guard: ASGIApp = Guard(
+        app, token, settings.read_open, settings.max_body_bytes, settings.body_timeout_s
+    )
     guard.fastapi = app  # type: ignore[attr-defined]
     return guard
 
@@ -612,6 +632,32 @@ def _bind(host: str, port: int) -> socket.socket:
     return sock
 
 
+def check_port_file(path: Path) -> str | None:
+    """A port file left by an earlier ``contiq serve``: None if there is none, or it is
+    stale (its process is gone: it is replaced, and that is said); the reason to refuse
+    the start if its process still runs."""
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+        pid = int(info["pid"])
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, KeyError, TypeError):
+        print(f"contiq serve: {path}: unreadable port file, replaced", file=sys.stderr)
+        return None
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        print(
+            f"contiq serve: {path}: stale port file of pid {pid} (gone), replaced", file=sys.stderr
+        )
+        return None
+    except PermissionError:
+        pass
+    if pid == os.getpid():
+        return None
+    return f"{path}: another contiq serve (pid {pid}) is running with this port file"
+
+
 def _write_port_file(path: Path, host: str, port: int) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps({"host": host, "port": port, "pid": os.getpid()}), encoding="utf-8")
@@ -631,6 +677,11 @@ def serve(
     start or died. Port 0 picks a free port; the port is printed (and written to
     ``port_file`` as JSON once the loop runs)."""
     stream = out or sys.stdout
+    if port_file is not None:
+        busy = check_port_file(Path(port_file))
+        if busy is not None:
+            print(f"contiq serve: error: {busy}", file=sys.stderr)
+            return 1
     token, source = resolve_token(settings)
     if not log.handlers:
         # Commands, moves and every tuning change go to stderr, one line each.
@@ -669,6 +720,9 @@ def serve(
         create_app(engine, token, ready),
         log_level="warning",
         ws_max_size=settings.max_ws_message_bytes,
+        # A cap on connections (beyond it: 503), and idle keep-alive connections closed.
+        limit_concurrency=settings.max_connections,
+        timeout_keep_alive=5,
         timeout_graceful_shutdown=3,
         lifespan="on",
     )

@@ -44,7 +44,8 @@ class ServeSettings(BaseModel):
     ``goal_tolerance_mm`` (mm): a move is "done" when the tip is this close to its goal
     within ``settle_timeout_s`` (s) of the reference's end, else it ends "off_goal" with the
     distance; ``servo_max_rate_hz`` (Hz): streamed targets faster than this are dropped and
-    counted;
+    counted; ``max_connections`` open connections at most (beyond: 503);
+    ``body_timeout_s`` (s) a request body not received by then gets 408;
     ``switch_interval_s`` (s) the interpreter's thread switch interval (shorter than the
     servo period, so the API threads cannot hold the loop off for long)."""
 
@@ -72,6 +73,8 @@ class ServeSettings(BaseModel):
     goal_tolerance_mm: float = Field(0.5, gt=0.0, le=50.0)
     settle_timeout_s: float = Field(2.0, gt=0.0, le=60.0)
     servo_max_rate_hz: float = Field(250.0, gt=0.0, le=10000.0)
+    max_connections: int = Field(64, ge=4, le=10000)
+    body_timeout_s: float = Field(10.0, gt=0.0, le=600.0)
     switch_interval_s: float = Field(0.0005, ge=1e-5, le=0.01)
 
     @field_validator("token")

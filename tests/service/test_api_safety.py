@@ -6,7 +6,12 @@ client fight over servo_cp, take strings for coordinates, need the internet for 
 
 from __future__ import annotations
 
+import json
+import os
 import re
+import socket
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -20,12 +25,16 @@ from api_harness import ServerProcess, start_server
 from websockets.sync.client import connect
 
 from service.api.client import ApiError, Client, MotionError
+from service.api.server import check_port_file
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     # A short move deadline margin, so a move whose clock ran on while paused would FAULT.
-    srv = start_server(tmp_path_factory.mktemp("srv"), ("serve.move_timeout_margin_s=0.5",))
+    srv = start_server(
+        tmp_path_factory.mktemp("srv"),
+        ("serve.move_timeout_margin_s=0.5", "serve.body_timeout_s=1.0"),
+    )
     yield srv
     srv.stop()
 
@@ -210,3 +219,31 @@ def test_a_stream_of_bad_moves_never_moves_the_robot(client: Client, tmp_path: P
         with pytest.raises(ApiError):
             client.post("/v1/move_cp", body)
     assert np.allclose(client.setpoint_cp(), p, atol=1e-9)
+
+
+def test_a_slow_upload_times_out_and_holds_nothing(server: ServerProcess, client: Client) -> None:
+    with socket.create_connection(("127.0.0.1", server.port), timeout=10.0) as sock:
+        sock.sendall(
+            b"PUT /v1/gains HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            + f"Authorization: Bearer {server.token}\r\n".encode()
+            + b'Content-Length: 100\r\n\r\n{"gain_1_s": '
+        )
+        t0 = time.monotonic()
+        reply = sock.recv(4096).decode()
+        waited = time.monotonic() - t0
+    assert reply.startswith("HTTP/1.1 408"), reply
+    assert 0.5 < waited < 8.0
+    assert client.operating_state()["state"] in ("DISABLED", "ENABLED")
+
+
+def test_a_port_file_of_a_dead_process_is_stale(tmp_path: Path, capsys: Any) -> None:
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = tmp_path / "stale.json"
+    stale.write_text(json.dumps({"host": "127.0.0.1", "port": 1, "pid": dead.pid}))
+    assert check_port_file(stale) is None
+    assert f"stale port file of pid {dead.pid}" in capsys.readouterr().err
+    alive = tmp_path / "alive.json"
+    alive.write_text(json.dumps({"host": "127.0.0.1", "port": 1, "pid": os.getppid()}))
+    reason = check_port_file(alive)
+    assert reason is not None and str(os.getppid()) in reason

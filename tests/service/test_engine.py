@@ -159,6 +159,11 @@ def test_tightened_constraints_reach_the_qp_and_the_check_and_hold_in_motion() -
     engine = lockstep_engine(small_scenario())
     step(engine, 50)
     answer(engine, engine.submit("state", "enable"))
+    # A move planned under the configured limits, that needs more bending than 20°/30°...
+    target = engine.snapshot.record.p_d_mm + np.array([40.0, 25.0, -20.0])
+    plan_m = engine.plan_move(MoveCpRequest(kind="point", target_mm=target.tolist()))
+    answer(engine, engine.submit("move", plan_m))
+    # ...and the limits tightened live while it runs: the rest of the move is limited.
     speed = [0.5, 20.0, 1.0, 1.0, 1.0, 1.0]
     plan = engine.plan_constraints(
         ConstraintsUpdate(theta_max_deg=[20.0, 30.0], motor_speed_max=speed)
@@ -173,10 +178,9 @@ def test_tightened_constraints_reach_the_qp_and_the_check_and_hold_in_motion() -
     assert np.allclose(
         loop.velocity_rows.upper[2:], 1.0 - loop.compensator.params.reserved_speed_mm_s
     )
-    # A move that asks for more bending than 20°/30° allows ends limited, never outside.
-    target = engine.snapshot.record.p_d_mm + np.array([40.0, 25.0, -20.0])
-    plan_m = engine.plan_move(MoveCpRequest(kind="point", target_mm=target.tolist()))
-    answer(engine, engine.submit("move", plan_m))
+    # A new move that the tightened limits cannot reach is refused before it starts.
+    with pytest.raises(CommandError, match="unreachable"):
+        engine.plan_move(MoveCpRequest(kind="point", target_mm=target.tolist()))
     worst_theta = [0.0, 0.0]
     motors_prev = engine.snapshot.record.motors
     worst_speed = 0.0
@@ -194,6 +198,7 @@ def test_tightened_constraints_reach_the_qp_and_the_check_and_hold_in_motion() -
     assert worst_theta[1] <= math.radians(30) + 1e-9
     assert worst_speed <= 1.0 + 1e-6
     assert sum(loop.stats.violations.values()) == 0
+    assert max(worst_theta) > math.radians(15.0)  # it really went toward the limit
     engine.shutdown()
 
 
@@ -212,3 +217,20 @@ def test_a_lost_simulated_link_faults_and_cannot_be_cleared_into_motion() -> Non
     step(engine, 2)
     assert engine.snapshot.record.state is OperatingState.FAULT
     engine.shutdown()
+
+
+def test_a_move_the_limits_cannot_reach_is_refused_before_anything_moves() -> None:
+    wide = lockstep_engine(small_scenario())
+    step(wide)
+    wide.plan_move(MoveCpRequest(kind="cube", edge_mm=80.0))  # the paper's cube: reachable
+    tight = lockstep_engine(small_scenario(limits={"theta_max_deg": 20.0}))
+    step(tight)
+    before = tight.snapshot.record.motors.copy()
+    with pytest.raises(CommandError) as exc:
+        tight.plan_move(MoveCpRequest(kind="cube", edge_mm=80.0))
+    assert exc.value.status == 422 and "unreachable" in exc.value.reason
+    assert "limits in force" in exc.value.reason
+    step(tight, 10)
+    assert np.array_equal(tight.snapshot.record.motors, before)
+    wide.shutdown()
+    tight.shutdown()
