@@ -276,6 +276,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve(sc, settings, telemetry=sink, port_file=args.port_file)
 
 
+def _cmd_board(args: argparse.Namespace) -> int:
+    """Clearing a latched board fault is an explicit command, never a side effect of a run."""
+    from service.config.build import clear_board_fault
+
+    print(f"contiq board: {clear_board_fault(args.address)}", flush=True)
+    return 0
+
+
 def _cmd_watch(args: argparse.Namespace) -> int:
     from service.api.watch import watch
 
@@ -363,6 +371,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=float, help="stop after this long (default: until ^C)")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a field")
     p.set_defaults(func=_cmd_emulate)
+    p = sub.add_parser("board", help="the motor board: clear a latched fault")
+    p.add_argument("action", choices=["clear-fault"], help="clear-fault: RESET a latched fault")
+    p.add_argument("address", help="the board, udp://HOST:PORT")
+    p.set_defaults(func=_cmd_board)
     p = sub.add_parser("watch", help="show a running service's telemetry in a Rerun viewer")
     p.add_argument("--url", default="http://127.0.0.1:8765")
     p.add_argument("--rate-hz", type=float, default=30.0)

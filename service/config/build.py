@@ -475,13 +475,19 @@ class Plant:
         board does not answer); the old link is closed. Hardware only."""
         if self.hardware is None:
             raise LinkError("the simulator's link cannot be reconnected")
-        link = _board_link(self.hardware, self.clock, self.period_s)
+        # The operator's explicit command: a fault the board latched is cleared (RESET).
+        link = _board_link(self.hardware, self.clock, self.period_s, clear_fault=True)
         self.link.close()
         self.link = link
         return link
 
 
-def _board_link(cfg: HardwareConfig, clock: Clock, period_s: float) -> BoardLink:
+def _board_link(
+    cfg: HardwareConfig, clock: Clock, period_s: float, clear_fault: bool = False
+) -> BoardLink:
+    """The link to the board. A fault the board latched before we connected is cleared
+    only when ``clear_fault`` says so (an operator's explicit command); otherwise the link
+    reports it and the loop starts in FAULT with its name."""
     return BoardLink(
         *cfg.board,
         clock,
@@ -489,8 +495,44 @@ def _board_link(cfg: HardwareConfig, clock: Clock, period_s: float) -> BoardLink
             period_s=period_s,
             timeout_s=max(cfg.link_timeout_s, 3.0 * period_s),
             connect_timeout_s=cfg.connect_timeout_s,
+            reset_on_connect=clear_fault,
         ),
     )
+
+
+def clear_board_fault(address: str, connect_timeout_s: float = 5.0) -> str:
+    """``contiq board clear-fault``: connect to the board at ``address`` (udp://HOST:PORT),
+    clear a latched fault (RESET) and disconnect (the motors held); what was cleared."""
+    host, port = parse_udp_address(address)
+    link = BoardLink(
+        host,
+        port,
+        WallClock(),
+        BoardLinkParams(
+            period_s=CALIBRATION_PERIOD_S,
+            timeout_s=1.0,
+            connect_timeout_s=connect_timeout_s,
+            reset_on_connect=False,
+        ),
+    )
+    latched = link.fault
+    link.close()
+    if latched is None:
+        return f"udp://{host}:{port}: no fault latched"
+    # A second connection, this time with the RESET the operator asked for.
+    link = BoardLink(
+        host,
+        port,
+        WallClock(),
+        BoardLinkParams(
+            period_s=CALIBRATION_PERIOD_S,
+            timeout_s=1.0,
+            connect_timeout_s=connect_timeout_s,
+            reset_on_connect=True,
+        ),
+    )
+    link.close()
+    return f"udp://{host}:{port}: cleared {latched}"
 
 
 def open_drivers(sc: Scenario, clock: WallClock) -> Plant:
