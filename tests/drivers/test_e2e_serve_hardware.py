@@ -172,6 +172,7 @@ def test_serve_drives_the_hardware_faults_on_link_loss_and_recovers_on_command(
             assert time.monotonic() - t_kill < 5.0, st
             time.sleep(0.01)
         t_fault = time.monotonic() - t_kill
+        print(f"FAULT seen {t_fault:.3f} s after the kill: {st['fault_reason']}")
         assert st["fault_reason"], st
         assert "actuator link" in st["fault_reason"] or "tracker" in st["fault_reason"]
         # Budget: the link's 100 ms timeout plus a busy machine's scheduling and polling.
