@@ -17,8 +17,8 @@ from service.bench import format_qp_bench, run_backend, run_qp_bench
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--cycles", type=int, default=5000)
-    ap.add_argument("--backends", default="pinv,osqp,daqp,qpsolvers:daqp,qpsolvers:osqp")
+    ap.add_argument("--cycles", type=int, default=2000, help="states per case")
+    ap.add_argument("--backends", default="osqp,daqp,qpsolvers:daqp,qpsolvers:osqp")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--breakdown", action="store_true", help="also time build/solve parts")
@@ -31,7 +31,7 @@ def main() -> None:
     print(format_qp_bench(result))
     if args.breakdown:
         print("\nbreakdown (µs, p50 / p99), statuses, worst position excess after the step")
-        for name in names:
+        for name in ("pinv", *names):
             b = run_backend(name, args.cycles, args.seed)
             qp_part = b.build_us + b.solve_us
             print(

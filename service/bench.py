@@ -2,12 +2,14 @@
 
 ``run_qp_bench`` times one full control step, what the servo loop does per cycle: the
 forward kinematics and the position Jacobian in χ (one call, the scalar fast path), the
-QP build, the solve and the actuation map (motor setpoints for χ + χ̇ dt), for the
-paper's pseudoinverse and each QP backend, on a cube-like run: the tip follows the edges
-of the paper's 80 mm cube at 10 mm/s with a 20 ms cycle, ẋ_ref = ṗ_d + k_p (p_d − p(χ)),
-and χ is integrated with the step's own χ̇ (so every backend drives its own, nearly
-identical, run). All backends run in one process, one after the other, with the garbage
-collector collected before each.
+method, and the actuation map (motor setpoints for χ + χ̇ dt). The states come from a
+cube-like run (the tip follows the edges of the paper's 80 mm cube at 10 mm/s with a
+20 ms cycle, ẋ_ref = ṗ_d + k_p (p_d − p(χ))), and from the same configurations with a
+faster task velocity in random directions, binned by how many rows the default step has
+active (0, 1, 3, 6). Every method runs on the same states, interleaved.
+
+``run_backend`` (bench/bench_qp.py --breakdown) drives one backend's own run and keeps its
+build and solve times.
 """
 
 from __future__ import annotations
@@ -81,12 +83,8 @@ def run_backend(
 ) -> StepSamples:
     """Run the cube-like loop for one backend and return the raw timings."""
     params = params or kinematics.ManipulatorParams()
-    limits = qp.StepLimits(
-        position=qp.Rows.of(kinematics.limit_rows(params)),
-        velocity=qp.Rows.of(kinematics.motor_speed_rows(params)),
-        margin_time_s=0.05,
-    )
-    weights = qp.Weights()
+    limits = _limits(params)
+    weights = _weights()
     solver = qp.make_solver(name)
     center = kinematics.default_cube_center_mm(params)
     p0, _ = cube_reference(center, 0.0, seed)
@@ -118,46 +116,204 @@ def run_backend(
     return StepSamples(step_us, build_us, solve_us, statuses, worst)
 
 
+@dataclass(frozen=True)
+class StepState:
+    """One cycle's inputs of the control step: χ, χ̇_prev (χ units, /s), ẋ_ref (mm/s)."""
+
+    chi: FloatArray
+    chi_dot_prev: FloatArray
+    xdot_ref_mm_s: FloatArray
+
+
+#: Active-row counts of the bench's cases (the first: the paper's cycles, no row active).
+ACTIVE_CASES = (0, 1, 3, 6)
+#: λ of the bare pseudoinverse baseline, (mm/s)² (the paper's eq. 11 damping).
+BARE_PINV_DAMPING = 1e-4
+
+
+def _limits(params: kinematics.ManipulatorParams) -> qp.StepLimits:
+    return qp.StepLimits(
+        position=qp.Rows.of(kinematics.limit_rows(params)),
+        velocity=qp.Rows.of(kinematics.motor_speed_rows(params)),
+        margin_time_s=0.05,
+    )
+
+
+def _weights() -> qp.Weights:
+    return qp.Weights(
+        task_weight=(1.0, 1.0, 1.0),
+        damping=1e-4,
+        smoothing=0.0,
+        centering=0.0,
+        centering_rate_per_s=1.0,
+        chi_rest=None,
+        scale=(1.0,) * 6,
+        centering_scale=None,
+    )
+
+
+def bench_states(
+    cycles: int, seed: int = 0, params: kinematics.ManipulatorParams | None = None
+) -> dict[int, list[StepState]]:
+    """States of the control step binned by how many rows the default step has active:
+    0 from the cube-like run (the paper's cycles), then 1, 3 and 6 from the same states
+    with a faster, randomly turned task velocity (so motor-speed and joint rows bind),
+    ``cycles`` of each where the search finds them. The same states feed every method."""
+    params = params or kinematics.ManipulatorParams()
+    limits, weights = _limits(params), _weights()
+    solver = qp.make_solver(qp.DEFAULT_SOLVER)
+    center = kinematics.default_cube_center_mm(params)
+    p0, _ = cube_reference(center, 0.0, seed)
+    chi = kinematics.solve_ik(params, p0).chi
+    chi_dot = np.zeros(6)
+    run: list[StepState] = []
+    for i in range(cycles):
+        p_d, v_d = cube_reference(center, i * CYCLE_S, seed)
+        tip, J = tip_and_position_jacobian_chi(params, chi)
+        xdot = v_d + FEEDBACK_GAIN_PER_S * (p_d - tip)
+        run.append(StepState(chi.copy(), chi_dot.copy(), xdot))
+        res = solver.solve(qp.build(J, xdot, chi, chi_dot, CYCLE_S, limits, weights))
+        chi, chi_dot = chi + res.chi_dot * CYCLE_S, res.chi_dot
+    out: dict[int, list[StepState]] = {k: [] for k in ACTIVE_CASES}
+    rng = np.random.default_rng(seed)
+    tries = 0
+    budget = max(40 * cycles, 20_000)
+    while tries < budget and any(len(out[k]) < cycles for k in ACTIVE_CASES):
+        tries += 1
+        base = run[tries % len(run)]
+        if tries <= len(run):
+            st = base
+        else:
+            d = rng.normal(size=3)
+            speed = float(rng.uniform(20.0, 400.0))
+            st = StepState(base.chi, base.chi_dot_prev, speed * d / np.linalg.norm(d))
+        _, J = tip_and_position_jacobian_chi(params, st.chi)
+        res = solver.solve(
+            qp.build(J, st.xdot_ref_mm_s, st.chi, st.chi_dot_prev, CYCLE_S, limits, weights)
+        )
+        k = len(res.active)
+        if k in out and len(out[k]) < cycles:
+            out[k].append(st)
+    return out
+
+
+def _bare_pinv(J: FloatArray, xdot: FloatArray) -> FloatArray:
+    """The floor: eq. (11) in NumPy, Jᵀ(JJᵀ + λI)⁻¹ ẋ, no limits, no build."""
+    out: FloatArray = J.T @ np.linalg.solve(J @ J.T + BARE_PINV_DAMPING * np.eye(3), xdot)
+    return out
+
+
+def _pink_mink(problem: qp.Problem) -> FloatArray:
+    """What the QP differential-IK libraries do per cycle: a NumPy build (here the same
+    problem) and a fresh ``qpsolvers.solve_qp`` call with DAQP."""
+    import qpsolvers
+
+    A, lo, hi = problem.A[6:], problem.l[6:], problem.u[6:]
+    up, dn = np.isfinite(hi), np.isfinite(lo)
+    G = np.vstack([A[up], -A[dn]])
+    h = np.concatenate([hi[up], -lo[dn]])
+    x = qpsolvers.solve_qp(
+        problem.P,
+        problem.q,
+        G if len(h) else None,
+        h if len(h) else None,
+        lb=problem.l[:6],
+        ub=problem.u[:6],
+        solver="daqp",
+    )
+    return np.zeros(6) if x is None else np.asarray(x, dtype=np.float64)
+
+
 def run_qp_bench(
-    cycles: int = 5000,
-    backends: Sequence[str] = ("pinv", "osqp", "daqp"),
+    cycles: int = 2000,
+    backends: Sequence[str] = ("osqp", "daqp"),
     seed: int = 0,
 ) -> dict[str, Any]:
-    """Time the full control step per backend; the JSON shape of ``contiq bench qp --json``:
-    {"cycles": N, "default": NAME, "backends": {NAME: {"step_us": {"p50", "p99", "max"},
-    "solve_us": {"p50", "p99"}, "ratio_p50_to_pinv"}}} (µs; solve_us is the solver's
-    own time, build excluded; the ratio is to pinv's step p50, null without pinv)."""
+    """Time the full control step (FK and Jacobian, the method, the motor map of
+    χ + χ̇ dt) of every method on the same states, interleaved (each state runs every
+    method, in an order that rotates, so drift and noise fall on all alike), per case of
+    0, 1, 3 and 6 active rows. Methods: ``bare_pinv`` (eq. 11 in NumPy: the floor, no
+    limits), ``qp+pinv`` (the QP build, then the pseudoinverse backend), ``pink_mink``
+    (the NumPy reference build and a fresh qpsolvers DAQP call), and each QP backend of
+    ``backends`` (persistent solver). JSON of ``contiq bench qp --json``:
+    {"cycles", "default", "cases": {"0": {"n", "methods": {NAME: {"p50", "p99", "max",
+    "ratio_p50_to_bare_pinv"}}}}} (µs)."""
     if cycles < 1:
         raise ValueError(f"cycles must be >= 1, got {cycles!r}")
-    samples = {name: run_backend(name, cycles, seed) for name in backends}
-    pinv_p50 = float(np.percentile(samples["pinv"].step_us, 50)) if "pinv" in samples else None
-    out: dict[str, Any] = {"cycles": cycles, "default": qp.DEFAULT_SOLVER, "backends": {}}
-    for name, s in samples.items():
-        p50 = float(np.percentile(s.step_us, 50))
-        out["backends"][name] = {
-            "step_us": {
-                "p50": round(p50, 2),
-                "p99": _percentile(s.step_us, 99),
-                "max": round(float(s.step_us.max()), 2),
+    params = kinematics.ManipulatorParams()
+    limits, weights = _limits(params), _weights()
+    states = bench_states(cycles, seed, params)
+    solvers = {name: qp.make_solver(name) for name in backends}
+    pinv_solver = qp.make_solver("pinv")
+
+    def bare(st: StepState) -> FloatArray:
+        _, J = tip_and_position_jacobian_chi(params, st.chi)
+        return _bare_pinv(J, st.xdot_ref_mm_s)
+
+    def qp_pinv(st: StepState) -> FloatArray:
+        _, J = tip_and_position_jacobian_chi(params, st.chi)
+        pr = qp.build(J, st.xdot_ref_mm_s, st.chi, st.chi_dot_prev, CYCLE_S, limits, weights)
+        return pinv_solver.solve(pr).chi_dot
+
+    def pink(st: StepState) -> FloatArray:
+        _, J = tip_and_position_jacobian_chi(params, st.chi)
+        pr = qp.build(
+            J, st.xdot_ref_mm_s, st.chi, st.chi_dot_prev, CYCLE_S, limits, weights, reference=True
+        )
+        return _pink_mink(pr)
+
+    def backend(solver: qp.Solver) -> Any:
+        def step(st: StepState) -> FloatArray:
+            _, J = tip_and_position_jacobian_chi(params, st.chi)
+            pr = qp.build(J, st.xdot_ref_mm_s, st.chi, st.chi_dot_prev, CYCLE_S, limits, weights)
+            return solver.solve(pr).chi_dot
+
+        return step
+
+    methods: dict[str, Any] = {"bare_pinv": bare, "qp+pinv": qp_pinv, "pink_mink": pink}
+    methods |= {name: backend(sv) for name, sv in solvers.items()}
+    names = list(methods)
+    out: dict[str, Any] = {"cycles": cycles, "default": qp.DEFAULT_SOLVER, "cases": {}}
+    for k, sts in states.items():
+        times: dict[str, list[float]] = {n: [] for n in names}
+        gc.collect()
+        for i, st in enumerate(sts):
+            order = names[i % len(names) :] + names[: i % len(names)]
+            for n in order:
+                t0 = time.perf_counter_ns()
+                chi_dot = methods[n](st)
+                kinematics.motors_from_chi(params, st.chi + chi_dot * CYCLE_S)
+                times[n].append((time.perf_counter_ns() - t0) * 1e-3)
+        if not sts:
+            out["cases"][str(k)] = {"n": 0, "methods": {}}
+            continue
+        floor = float(np.percentile(times["bare_pinv"], 50))
+        out["cases"][str(k)] = {
+            "n": len(sts),
+            "methods": {
+                n: {
+                    "p50": _percentile(np.asarray(t), 50),
+                    "p99": _percentile(np.asarray(t), 99),
+                    "max": round(float(np.max(t)), 2),
+                    "ratio_p50_to_bare_pinv": round(float(np.percentile(t, 50)) / floor, 2),
+                }
+                for n, t in times.items()
             },
-            "solve_us": {"p50": _percentile(s.solve_us, 50), "p99": _percentile(s.solve_us, 99)},
-            "ratio_p50_to_pinv": round(p50 / pinv_p50, 3) if pinv_p50 else None,
         }
     return out
 
 
 def format_qp_bench(result: dict[str, Any]) -> str:
-    """The ``run_qp_bench`` object as a plain-text table (µs)."""
-    lines = [
-        f"cycles {result['cycles']}, default backend {result['default']}",
-        f"{'backend':18s} {'step p50':>9s} {'p99':>9s} {'max':>9s} {'solve p50':>10s} "
-        f"{'p99':>9s} {'x pinv':>7s}",
-    ]
-    for name, r in result["backends"].items():
-        s, v = r["step_us"], r["solve_us"]
-        ratio = r["ratio_p50_to_pinv"]
-        lines.append(
-            f"{name:18s} {s['p50']:9.1f} {s['p99']:9.1f} {s['max']:9.1f} {v['p50']:10.1f} "
-            f"{v['p99']:9.1f} {ratio if ratio is not None else float('nan'):7.2f}"
-        )
+    """The ``run_qp_bench`` object as a plain-text table per case (µs)."""
+    lines = [f"cycles {result['cycles']} per case, default backend {result['default']}"]
+    for k, case in result["cases"].items():
+        lines.append(f"\n{k} active rows ({case['n']} states)")
+        if not case["n"]:
+            continue
+        lines.append(f"{'method':18s} {'p50':>8s} {'p99':>8s} {'max':>9s} {'x bare pinv':>12s}")
+        for name, r in case["methods"].items():
+            lines.append(
+                f"{name:18s} {r['p50']:8.1f} {r['p99']:8.1f} {r['max']:9.1f} "
+                f"{r['ratio_p50_to_bare_pinv']:12.2f}"
+            )
     return "\n".join(lines)
