@@ -504,34 +504,26 @@ def clear_board_fault(address: str, connect_timeout_s: float = 5.0) -> str:
     """``contiq board clear-fault``: connect to the board at ``address`` (udp://HOST:PORT),
     clear a latched fault (RESET) and disconnect (the motors held); what was cleared."""
     host, port = parse_udp_address(address)
-    link = BoardLink(
-        host,
-        port,
-        WallClock(),
-        BoardLinkParams(
-            period_s=CALIBRATION_PERIOD_S,
-            timeout_s=1.0,
-            connect_timeout_s=connect_timeout_s,
-            reset_on_connect=False,
-        ),
-    )
+
+    def connect(reset: bool) -> BoardLink:
+        return BoardLink(
+            host,
+            port,
+            WallClock(),
+            BoardLinkParams(
+                period_s=CALIBRATION_PERIOD_S,
+                timeout_s=1.0,
+                connect_timeout_s=connect_timeout_s,
+                reset_on_connect=reset,
+            ),
+        )
+
+    link = connect(reset=False)
     latched = link.fault
     link.close()
     if latched is None:
         return f"udp://{host}:{port}: no fault latched"
-    # A second connection, this time with the RESET the operator asked for.
-    link = BoardLink(
-        host,
-        port,
-        WallClock(),
-        BoardLinkParams(
-            period_s=CALIBRATION_PERIOD_S,
-            timeout_s=1.0,
-            connect_timeout_s=connect_timeout_s,
-            reset_on_connect=True,
-        ),
-    )
-    link.close()
+    connect(reset=True).close()  # the RESET the operator asked for
     return f"udp://{host}:{port}: cleared {latched}"
 
 
