@@ -335,7 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["qp"])
     p.add_argument("--json", action="store_true")
-    p.add_argument("--cycles", type=int, default=2000, help="states per case (0, 1, 3, 6 active rows)")
+    p.add_argument(
+        "--cycles", type=int, default=2000, help="states per case (0, 1, 3, 6 active rows)"
+    )
     p.set_defaults(func=_cmd_bench)
     p = sub.add_parser("sweep", help="run every point of a sweep file (resumable)")
     p.add_argument("sweep")
