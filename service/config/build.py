@@ -95,8 +95,10 @@ def plant_params(sc: Scenario) -> tuple[PlantParams, TrackerParams]:
     return plant, tracker
 
 
-def check_sections(sc: Scenario, source: str) -> None:
-    """Build every parameter object once so that a bad value fails at load time."""
+def check_sections(sc: Scenario, source: str, *, plan: bool = True) -> None:
+    """Build every parameter object once so that a bad value fails at load time; with
+    ``plan``, also the scenario's trajectory and faults (:func:`check_plan`; not for the
+    service, which plans each move as it comes, against the limits in force)."""
     try:
         manipulator_params(sc)
         plant_params(sc)
@@ -123,7 +125,8 @@ def check_sections(sc: Scenario, source: str) -> None:
             hardware_config(sc)
         check_speeds(sc)
         check_stale_thresholds(sc)
-        check_plan(sc)
+        if plan:
+            check_plan(sc)
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
 

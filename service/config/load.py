@@ -14,14 +14,17 @@ from service.config.build import check_sections
 from service.config.scenario import Scenario, ScenarioError, apply_overrides, format_validation
 
 
-def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
-    """Validate raw data; errors name every bad field with its dotted path."""
+def scenario_from_dict(
+    data: dict[str, Any], source: str = "scenario", *, plan: bool = True
+) -> Scenario:
+    """Validate raw data; errors name every bad field with its dotted path. ``plan``:
+    also plan the scenario's trajectory and faults (False for the service's config)."""
     try:
         sc = Scenario.model_validate(data)
     except ValidationError as exc:
         raise format_validation(exc, source) from None
     # Validate the sections owned by other packages now, so a bad field fails before a run.
-    check_sections(sc, source)
+    check_sections(sc, source, plan=plan)
     return sc
 
 

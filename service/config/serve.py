@@ -131,7 +131,8 @@ def serve_config_from_dict(
             for e in exc.errors()
         ]
         raise ScenarioError(f"{source}: invalid config:\n  " + "\n  ".join(lines)) from None
-    return scenario_from_dict(raw, source), settings
+    # The service plans each move as it comes (service.api.engine), not [trajectory].
+    return scenario_from_dict(raw, source, plan=False), settings
 
 
 def load_serve_config(

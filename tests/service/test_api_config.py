@@ -67,3 +67,14 @@ def test_the_token_is_refused_on_the_command_line_and_never_echoed(tmp_path: Pat
     with pytest.raises(ScenarioError, match="CONTIQ_TOKEN") as exc:
         resolve_token(ServeSettings(), {"CONTIQ_TOKEN": "weak secret"})
     assert "weak secret" not in str(exc.value)
+
+
+def test_the_service_config_does_not_plan_the_scenario_trajectory() -> None:
+    """contiq run refuses a cube its limits cannot reach; the service, which plans each
+    move as it comes against the limits in force, accepts the same limits."""
+    from service.config.load import scenario_from_dict
+
+    with pytest.raises(ScenarioError, match="out of reach"):
+        scenario_from_dict({"limits": {"theta_max_deg": 20.0}})
+    sc, _ = load_serve_config(None, ["limits.theta_max_deg=20.0"])
+    assert sc.limits.theta_max_deg == 20.0

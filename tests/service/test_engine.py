@@ -58,7 +58,7 @@ def answer(engine: Engine, fut: Future[Any]) -> Any:
 def small_scenario(**over: Any) -> Scenario:
     data: dict[str, Any] = {"name": "engine", "compensation": {"identify": False}}
     data.update(over)
-    return scenario_from_dict(data)
+    return scenario_from_dict(data, plan=False)  # as the service loads its config
 
 
 def test_run_and_the_service_send_the_same_motor_commands() -> None:
