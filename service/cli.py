@@ -136,6 +136,8 @@ EXIT_DONE = 0
 EXIT_INVALID_INPUT = 2
 EXIT_DEVICE = 3
 EXIT_FAULT = 4
+#: A run stopped by SIGINT / SIGTERM (it braked to rest, held, and printed its summary).
+EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
 
 #: FAULT reasons that are the devices' failing, not the controller's (service.control.loop).
 _DEVICE_FAULTS = ("actuator link:", "tracker:")
@@ -163,6 +165,8 @@ def strict_json(value: Any, indent: int | None = 2) -> str:
 def run_exit_code(summary: dict[str, Any]) -> int:
     """0 for a run that did not fault; 3 when it faulted because a device or its link
     failed; 4 for any other FAULT (the controller's monitors stopped it)."""
+    if summary.get("interrupted") in EXIT_SIGNAL and summary.get("state") != "FAULT":
+        return EXIT_SIGNAL[summary["interrupted"]]
     if summary.get("state") != "FAULT":
         return EXIT_DONE
     reasons = [f["reason"] for f in summary.get("faults", []) if f.get("state") == "FAULT"]
@@ -184,7 +188,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
         if "telemetry" in res.summary:
             _print_telemetry(res.summary["telemetry"])
     code = run_exit_code(res.summary)
-    if code != EXIT_DONE:
+    if code in EXIT_SIGNAL.values():
+        print(
+            f"contiq: run interrupted by {res.summary['interrupted']}: braked to rest and "
+            f"held (exit {code})",
+            file=sys.stderr,
+        )
+    elif code != EXIT_DONE:
         last = res.summary["faults"][-1]["reason"] if res.summary["faults"] else "FAULT"
         print(f"contiq: run ended in FAULT: {last} (exit {code})", file=sys.stderr)
     return code

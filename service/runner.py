@@ -4,8 +4,11 @@ from the one builder (service.config.build), as it does for ``contiq serve``."""
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -13,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.interfaces import LinkError
+from service.api.motion import StopReference
 from service.config import build
 from service.config.scenario import FaultEvent, Scenario
 from service.control.controllers import QPController
@@ -21,6 +25,36 @@ from service.control.state import OperatingState
 from service.telemetry import RerunTelemetry, open_telemetry, params_from_scenario
 
 Array = NDArray[np.float64]
+
+#: After a signal's brake reaches rest, the loop holds this long before the run ends (s).
+BRAKE_SETTLE_S = 0.1
+
+
+class _Interrupt:
+    """SIGTERM and SIGINT during a run: noted (the loop brakes to rest, holds and ends with
+    its summary), installed only in the main thread and restored afterwards."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+
+        def note(signum: int, frame: object) -> None:
+            self.signum = signum
+
+        for s in old:
+            signal.signal(s, note)
+        try:
+            yield
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
 
 #: How long the loop watches the tracker before enabling (s): in lock-step simulation, and
 #: on the wall clock (the devices' first frames and the link's handshake settle).
@@ -175,6 +209,8 @@ def _run_on(
     active: list[tuple[float, FaultEvent]] = []
     last_frame = -1
 
+    braking = False  # after SIGTERM / SIGINT: the brake is not part of the statistics
+
     def on_record(rec: CycleRecord) -> None:
         nonlocal last_frame
         if robot is not None:
@@ -191,7 +227,10 @@ def _run_on(
             # The statistics are over the motion proper: a paused or faulted stretch is
             # not tracking (the reference runs on while the robot stands).
             trace.in_window.append(
-                bool(in_window) and t_ref <= ref.duration_s and rec.state is OperatingState.ENABLED
+                bool(in_window)
+                and t_ref <= ref.duration_s
+                and rec.state is OperatingState.ENABLED
+                and not braking
             )
             trace.segment_label.append(label.label if label is not None else "")
         sample = loop.last_meas
@@ -203,6 +242,7 @@ def _run_on(
                 (lab is None or lab.kind != "approach")
                 and 0.0 <= t_then <= ref.duration_s
                 and rec.state is OperatingState.ENABLED
+                and not braking
             ):
                 p_d_then, _, _ = ref.sample(t_then)
                 trace.meas_t_s.append(sample.timestamp_s)
@@ -218,30 +258,51 @@ def _run_on(
     clock = plant.clock
     t_next = clock.now_s()
     next_progress = 0.0
-    while t_next < t_end - 1e-12 and loop.state.state is not OperatingState.FAULT:
-        now = clock.now_s()
-        if robot is not None:
-            # [[faults]] t_s counts from the trajectory's start (the loop enabled), not from
-            # the clock's zero: a motion calibration before it takes ~17 s.
-            t_traj = now - loop.reference_t0_s
-            while pending and pending[0].t_s <= t_traj:
-                ev = pending.pop(0)
-                _apply_fault(robot, loop, ev, now)
-                if ev.duration_s is not None:
-                    active.append((now + ev.duration_s, ev))
-            for item in [a for a in active if a[0] <= now]:
-                _end_fault(robot, item[1])
-                active.remove(item)
-        loop.run_cycle()
-        if loop.state.state is OperatingState.FAULT:
-            break
-        if progress is not None and now >= next_progress:
-            progress(min(1.0, now / t_end))
-            next_progress = now + 1.0
-        t_next += period
-        if plant.realtime and t_next < clock.now_s() - period:
-            t_next = clock.now_s()  # after a long stall, do not burst to catch up
-        clock.sleep_until(t_next)
+    interrupted = _Interrupt()
+    with interrupted.installed():
+        while t_next < t_end - 1e-12 and loop.state.state is not OperatingState.FAULT:
+            now = clock.now_s()
+            if interrupted.signum is not None and not braking:
+                # SIGTERM / SIGINT: brake to rest along the path from this cycle on, then
+                # hold and end with the summary (never just stop commanding mid-motion).
+                braking = True
+                p_b, v_b, a_b = loop.reference.sample(now - loop.reference_t0_s)
+                stop = StopReference(
+                    p_b, v_b, a_b, sc.trajectory.a_max_mm_s2, sc.trajectory.j_max_mm_s3
+                )
+                loop.set_reference(stop)
+                t_end = now + stop.duration_s + BRAKE_SETTLE_S
+            if braking:
+                loop.run_cycle()
+                t_next += period
+                clock.sleep_until(t_next)
+                continue
+            if robot is not None:
+                # [[faults]] t_s counts from the trajectory's start (the loop enabled), not from
+                # the clock's zero: a motion calibration before it takes ~17 s.
+                t_traj = now - loop.reference_t0_s
+                while pending and pending[0].t_s <= t_traj:
+                    ev = pending.pop(0)
+                    _apply_fault(robot, loop, ev, now)
+                    if ev.duration_s is not None:
+                        active.append((now + ev.duration_s, ev))
+                for item in [a for a in active if a[0] <= now]:
+                    _end_fault(robot, item[1])
+                    active.remove(item)
+            loop.run_cycle()
+            if loop.state.state is OperatingState.FAULT:
+                break
+            if progress is not None and now >= next_progress:
+                progress(min(1.0, now / t_end))
+                next_progress = now + 1.0
+            t_next += period
+            if plant.realtime and t_next < clock.now_s() - period:
+                t_next = clock.now_s()  # after a long stall, do not burst to catch up
+            clock.sleep_until(t_next)
+    if braking and loop.state.state is not OperatingState.FAULT:
+        hold = getattr(plant.link, "hold", None)
+        if callable(hold):
+            hold()
     wall = time.perf_counter() - wall0
     close_error: str | None = None
     try:
@@ -250,6 +311,8 @@ def _run_on(
         # The run has happened: a device that fails to close must not lose its summary.
         close_error = f"closing the devices failed: {exc}"
     summary = summarise(sc, loop, trace, clock.now_s(), wall)
+    if interrupted.signum is not None:
+        summary["interrupted"] = signal.Signals(interrupted.signum).name
     if close_error is not None:
         summary["close_error"] = close_error
     # The origin of [[faults]] t_s and of the trace's reference time (clock time, s).
