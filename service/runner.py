@@ -424,6 +424,12 @@ def summarise(
         "tracker": dict(st.tracker_events),
         "state": loop.state.state.value,
         "faults": faults,
+        # Every state change of the run, with its reason (as the service streams them).
+        "events": [
+            {"t_s": round(ev.t_s, 4), "state": ev.state.value, "reason": ev.reason}
+            for ev in loop.state.history
+            if not ev.refused
+        ],
         "duration_s": float(sim_s),
         "wall_s": float(wall_s),
         "sim_speed": float(sim_s / wall_s) if wall_s > 0 else float("inf"),

@@ -69,6 +69,9 @@ def test_link_loss_faults_with_a_reason() -> None:
     # from the clock's zero.
     assert s["trajectory_t0_s"] > 0.05
     assert s["faults"][0]["t_s"] == pytest.approx(s["trajectory_t0_s"] + 0.5, abs=0.0021)
+    # Every state change is in the summary, in order, with its reason.
+    assert [e["state"] for e in s["events"]] == ["ENABLED", "FAULT"]
+    assert "link" in s["events"][-1]["reason"]
 
 
 def test_a_late_tracker_is_reported_and_its_holds_escalate() -> None:
