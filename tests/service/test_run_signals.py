@@ -22,11 +22,13 @@ pytestmark = pytest.mark.wallclock
 )
 def test_a_signal_brakes_holds_and_reports(sig: int, code: int, name: str) -> None:
     cmd = [sys.executable, "-m", "service.cli", "run", "scenarios/paper_closed_0g.toml", "--json"]
-    cmd += ["--set", "compensation.identify=false", "--set", "trajectory.edge_mm=40"]
+    # The 80 mm cube at 5 mm/s: 4 min of simulated motion, far longer than the wait below
+    # even at the simulator's best speed.
+    cmd += ["--set", "compensation.identify=false", "--set", "trajectory.v_max_mm_s=5"]
     proc = subprocess.Popen(
         cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
     )
-    time.sleep(6.0)  # imports, then well into the cube (it simulates far faster than real time)
+    time.sleep(4.0)  # imports, then into the cube
     assert proc.poll() is None, proc.communicate()
     proc.send_signal(sig)
     out, err = proc.communicate(timeout=60)
