@@ -4,6 +4,7 @@ network, a board reboot, host silence and a dead board."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import numpy as np
 import pytest
@@ -21,9 +22,19 @@ from drivers.board import (
     parse_udp_address,
 )
 from drivers.clock import WallClock
-from drivers.interfaces import ActuatorLink, LinkError
+from drivers.interfaces import ActuatorLink, LinkError, MotorState
 
 HOME = np.array([0.0, 60.0, 0.0, 0.0, 0.0, 0.0])
+
+# Host and board run here in real time, as threads of this process, so they share the CPU
+# with whatever else the machine is doing; a busy 2-core machine stalls a thread for tens
+# of ms now and then (~100 ms seen). Hence a 50 ms command period (the board's 3-period
+# watchdog is then 150 ms), host timeouts of seconds, and waits that poll for the expected
+# event until a generous deadline rather than sleeping a fixed time and hoping. The exact
+# watchdog arithmetic is tested on board time in test_board_protocol.py.
+PERIOD_S = 0.05
+TIMEOUT_S = 2.0  # host side: no telemetry for this long while commanding is a fault
+DEADLINE_S = 10.0  # for something that must happen; only a failing test waits this long
 
 
 def ramp(k: int) -> np.ndarray:
@@ -50,14 +61,24 @@ def stream(link: BoardLink, clock: WallClock, n: int, period_s: float, sent: dic
     return states
 
 
-def wait_fault(link: BoardLink, timeout_s: float = 1.0) -> str | None:
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < timeout_s:
-        fault = link.read_state().fault
-        if fault is not None:
-            return fault
-        time.sleep(0.005)
-    return None
+def wait_until(pred: Callable[[], bool], timeout_s: float = DEADLINE_S) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.002)
+    return True
+
+
+def wait_fault(link: BoardLink, timeout_s: float = DEADLINE_S) -> str | None:
+    wait_until(lambda: link.read_state().fault is not None, timeout_s)
+    return link.read_state().fault
+
+
+def wait_ack(link: BoardLink, seq: int) -> MotorState:
+    """The host's reading once the board has answered command ``seq``."""
+    assert wait_until(lambda: link.read_state().last_command_seq >= seq), link.read_state()
+    return link.read_state()
 
 
 def test_parse_udp_address() -> None:
@@ -67,16 +88,15 @@ def test_parse_udp_address() -> None:
             parse_udp_address(bad)
 
 
+@pytest.mark.wallclock
 def test_round_trip(board: BoardServer) -> None:
     clock = WallClock()
-    # Periods of 20 ms (the paper's): the board's 3-period watchdog must not trip on the
-    # scheduling hiccups of a shared test machine.
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=0.02))
+    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S))
     assert isinstance(link, ActuatorLink)
     assert link.session == board.core.session
     sent: dict[int, np.ndarray] = {}
-    states = stream(link, clock, 40, 0.02, sent)
-    last = link.read_state()
+    states = stream(link, clock, 20, PERIOD_S, sent)
+    last = wait_ack(link, max(sent))
     tracking = board.core.state
     link.close()  # at once: a silence of 3 periods would trip the board's watchdog
     assert tracking is BoardState.TRACKING
@@ -87,19 +107,24 @@ def test_round_trip(board: BoardServer) -> None:
             np.testing.assert_array_equal(s.positions, sent[s.last_command_seq])
     assert last.last_command_seq == max(sent)
     link.close()  # idempotent
-    time.sleep(0.05)
-    # close asks the board to hold, which disarms its watchdog: no fault after the host left
-    assert board.core.state is BoardState.HOLDING
+    # close asks the board to hold, which disarms its watchdog: no fault after the host
+    # left, however long it stays away (here two watchdog periods).
+    assert wait_until(lambda: board.core.state is not BoardState.TRACKING)
+    time.sleep(2 * 3 * PERIOD_S)
+    assert board.core.state is BoardState.HOLDING and board.core.fault_bits == FaultBits.NONE
     with pytest.raises(LinkError, match="closed"):
         link.send_setpoints(HOME, 0.0)
 
 
+@pytest.mark.wallclock
 def test_lossy_network() -> None:
     # With ~10 % of commands lost or corrupted and 5 % held back past the next one, runs of
     # 3 missing periods are expected now and then, and a 3-period watchdog would (rightly)
     # trip; this test is about what the protocol does with each datagram, so the board's
-    # watchdog is widened here (it is tested on its own below).
-    board = BoardServer(BoardCore(IdealMotors(HOME), BoardParams(watchdog_cycles=8))).start()
+    # watchdog is widened here to 20 periods, 0.4 s, which a scheduling stall on a busy
+    # machine does not reach either (it is tested on its own below). The period stays
+    # 20 ms: the relay holds a reordered datagram back 25 ms, past the next command.
+    board = BoardServer(BoardCore(IdealMotors(HOME), BoardParams(watchdog_cycles=20))).start()
     imp = Impairment(
         loss=0.05, duplicate=0.05, corrupt=0.05, reorder=0.05, delay_s=(0.0, 0.003), reorder_s=0.025
     )
@@ -111,11 +136,12 @@ def test_lossy_network() -> None:
             host,
             port,
             clock,
-            BoardLinkParams(period_s=0.02, timeout_s=0.25, hello_interval_s=0.02),
+            BoardLinkParams(period_s=0.02, timeout_s=TIMEOUT_S, hello_interval_s=0.02),
         )
         sent: dict[int, np.ndarray] = {}
         states = stream(link, clock, 100, 0.02, sent)
-        states.append(link.read_state())
+        # The answers to the last commands may still be on their way (or lost: 2 may be).
+        states.append(wait_ack(link, max(sent) - 2))
         tracking = board.core.state
         link.close()
         assert tracking is BoardState.TRACKING
@@ -137,81 +163,91 @@ def test_lossy_network() -> None:
         board.stop()
 
 
+@pytest.mark.wallclock
 def test_board_reboot_faults_the_host(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=0.02))
+    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S))
     sent: dict[int, np.ndarray] = {}
-    stream(link, clock, 10, 0.02, sent)
+    stream(link, clock, 5, PERIOD_S, sent)
+    assert wait_ack(link, max(sent)).fault is None
     board.reboot()
     fault = None
-    for _ in range(10):
+    deadline = time.monotonic() + DEADLINE_S
+    while fault is None and time.monotonic() < deadline:
         try:
-            link.send_setpoints(ramp(11), clock.now_s())
+            link.send_setpoints(ramp(6), clock.now_s())
         except LinkError as exc:
             fault = str(exc)
             break
-        time.sleep(0.02)
+        time.sleep(PERIOD_S)
         fault = link.read_state().fault
-        if fault:
-            break
     assert fault is not None and "rebooted" in fault
     assert board.core.state is BoardState.BOOT  # the stale-session command was not applied
     assert board.core.counters.wrong_session >= 1
     with pytest.raises(LinkError, match="rebooted"):
-        link.send_setpoints(ramp(12), clock.now_s())
+        link.send_setpoints(ramp(7), clock.now_s())
     link.close()
 
 
+@pytest.mark.wallclock
 def test_host_silence_trips_the_watchdog_and_holds(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=0.005, timeout_s=0.05))
+    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S))
     sent: dict[int, np.ndarray] = {}
-    stream(link, clock, 10, 0.005, sent)
-    held = board.core.backend.positions()
-    time.sleep(0.1)  # host silent for 20 periods
+    stream(link, clock, 5, PERIOD_S, sent)
+    # Once the last command is answered, the motors are where it put them.
+    assert wait_ack(link, max(sent)).fault is None
     core = board.core
-    assert core.state is BoardState.FAULT and core.fault_bits & FaultBits.WATCHDOG
+    held = sent[max(sent)]
+    np.testing.assert_array_equal(core.backend.positions(), held)
+    # The host falls silent: after 3 periods the board trips, latches WATCHDOG and holds.
+    assert wait_until(lambda: core.state is not BoardState.TRACKING)
+    assert core.state is BoardState.FAULT and core.fault_bits == FaultBits.WATCHDOG
     np.testing.assert_array_equal(core.backend.positions(), held)
     # The host learns it from the board's answer to its next command, and stops.
-    link.send_setpoints(ramp(11), clock.now_s())
+    link.send_setpoints(ramp(6), clock.now_s())
     assert wait_fault(link) == "board fault: watchdog"
     with pytest.raises(LinkError, match="watchdog"):
-        link.send_setpoints(ramp(12), clock.now_s())
+        link.send_setpoints(ramp(7), clock.now_s())
     np.testing.assert_array_equal(core.backend.positions(), held)
     link.close()
-    # The latch persists until an explicit reset: a new link without reset is refused ...
-    no_reset = BoardLinkParams(period_s=0.005, reset_on_connect=False)
+    # The latch persists until an explicit reset: a new link without reset is refused (it
+    # learns the board's state in its handshake) ...
+    no_reset = BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S, reset_on_connect=False)
     link2 = BoardLink(*board.address, clock, no_reset)
-    time.sleep(0.01)
     fault2 = link2.read_state().fault
     assert fault2 is not None and "watchdog" in fault2
     link2.close()
     # ... and a link that resets clears it.
-    link3 = BoardLink(*board.address, clock, BoardLinkParams(period_s=0.005))
+    link3 = BoardLink(
+        *board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S)
+    )
     assert link3.read_state().fault is None
     assert board.core.state is BoardState.HOLDING
     link3.close()
 
 
+@pytest.mark.wallclock
 def test_dead_board_faults_within_timeout(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=0.005, timeout_s=0.05))
+    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=0.5))
     sent: dict[int, np.ndarray] = {}
-    stream(link, clock, 5, 0.005, sent)
+    stream(link, clock, 5, PERIOD_S, sent)
     board.stop()
     t0 = clock.now_s()
     fault = None
-    while clock.now_s() - t0 < 1.0 and fault is None:
+    while clock.now_s() - t0 < DEADLINE_S and fault is None:
         try:
             link.send_setpoints(ramp(6), clock.now_s())
             fault = link.read_state().fault
         except LinkError as exc:
             fault = str(exc)
-        time.sleep(0.005)
+        time.sleep(PERIOD_S)
     assert fault is not None and ("unreachable" in fault or "no telemetry" in fault)
     link.close()
 
 
+@pytest.mark.wallclock
 def test_connect_to_nothing_fails_clearly() -> None:
     import socket
 
@@ -223,16 +259,23 @@ def test_connect_to_nothing_fails_clearly() -> None:
         BoardLink("127.0.0.1", port, WallClock(), BoardLinkParams(connect_timeout_s=0.2))
 
 
+@pytest.mark.wallclock
 def test_explicit_hold_disarms_the_watchdog_until_the_next_command(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=0.005))
+    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S))
     sent: dict[int, np.ndarray] = {}
-    stream(link, clock, 5, 0.005, sent)
+    stream(link, clock, 5, PERIOD_S, sent)
     link.hold()
-    time.sleep(0.1)  # 20 periods of silence, announced
-    assert board.core.state is BoardState.HOLDING
+    wait_ack(link, link._seq)
+    time.sleep(4 * 3 * PERIOD_S)  # four watchdog periods of silence, announced
+    assert board.core.state is BoardState.HOLDING and board.core.fault_bits == FaultBits.NONE
+    # The next command re-arms the watchdog: the board's answer to it says TRACKING ...
     link.send_setpoints(ramp(5), clock.now_s())
-    time.sleep(0.02)
-    assert board.core.state in (BoardState.TRACKING, BoardState.FAULT)
-    assert link.read_state().last_command_seq == link._seq
+    answer = wait_ack(link, link._seq)
+    tm = link.telemetry()  # the newest frame: that answer (nothing was sent after it)
+    assert tm is not None and tm.echo_seq == answer.last_command_seq == link._seq
+    assert tm.state is BoardState.TRACKING and tm.fault_bits == FaultBits.NONE
+    # ... and as no command follows it, the silence now trips the watchdog.
+    assert wait_until(lambda: board.core.state is not BoardState.TRACKING)
+    assert board.core.state is BoardState.FAULT and board.core.fault_bits == FaultBits.WATCHDOG
     link.close()

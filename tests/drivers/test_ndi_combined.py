@@ -6,7 +6,7 @@ import struct
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
@@ -94,8 +94,7 @@ def test_fixed_point_fields(v: float) -> None:
 @given(st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4))
 def test_quaternion_round_trip(q: list[float]) -> None:
     qa = np.array(q)
-    if np.linalg.norm(qa) < 1e-3:
-        return
+    assume(np.linalg.norm(qa) >= 1e-3)  # a quaternion needs a direction to normalise
     R = Rotation.from_quat(np.r_[qa[1:], qa[0]]).as_matrix()
     np.testing.assert_allclose(quat_to_matrix(quat_from_matrix(R)), R, atol=1e-12)
     np.testing.assert_allclose(quat_to_matrix(qa), R, atol=1e-12)

@@ -19,6 +19,9 @@ nditracker = pytest.importorskip("sksurgerynditracker.nditracker")
 from drivers.ndi.combined import quat_to_matrix  # noqa: E402
 from drivers.ndi.emulator import VegaEmulatorParams  # noqa: E402
 
+# The emulator's 60 Hz frame counter runs on the wall clock (the client must see it advance).
+pytestmark = pytest.mark.wallclock
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 

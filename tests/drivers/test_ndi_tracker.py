@@ -31,7 +31,13 @@ def rom(tmp_path: Path) -> str:
     return str(p)
 
 
-def wait_for(pred: Any, timeout_s: float = 3.0) -> bool:
+# These tests run the driver against the emulator in real time, in this process: on a busy
+# machine a thread can be off the CPU for tens of ms, so waits poll for what must happen
+# until a deadline of seconds (only a failing test waits that long).
+DEADLINE_S = 10.0
+
+
+def wait_for(pred: Any, timeout_s: float = DEADLINE_S) -> bool:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout_s:
         if pred():
@@ -40,10 +46,13 @@ def wait_for(pred: Any, timeout_s: float = 3.0) -> bool:
     return False
 
 
-def collect(tr: NdiTracker, duration_s: float) -> list[Any]:
+def collect(tr: NdiTracker, duration_s: float, at_least: int = 0) -> list[Any]:
+    """Each new sample, for ``duration_s`` and until there are ``at_least`` of them."""
     out, last = [], None
     t0 = time.monotonic()
-    while time.monotonic() - t0 < duration_s:
+    while time.monotonic() - t0 < duration_s or (
+        len(out) < at_least and time.monotonic() - t0 < DEADLINE_S
+    ):
         s = tr.latest()
         if s is not None and (last is None or s.frame != last):
             out.append(s)
@@ -77,6 +86,7 @@ def test_params_validated(rom: str, tmp_path: Path) -> None:
         NdiTrackerParams(rom_path=rom, poll_hz=0.0)
 
 
+@pytest.mark.wallclock
 def test_samples_in_marker_frame_with_frame_times(rom: str) -> None:
     src = ClockedSource(latency_s=0.014)
     clock = WallClock()
@@ -84,10 +94,10 @@ def test_samples_in_marker_frame_with_frame_times(rom: str) -> None:
     tr = NdiTracker(*emu.address, clock, NdiTrackerParams(rom_path=rom))
     try:
         assert isinstance(tr, Tracker)
-        assert tr.wait_connected(3.0), tr.last_error
+        assert tr.wait_connected(DEADLINE_S), tr.last_error
         assert "Vega" in tr.version
-        samples = collect(tr, 0.6)
-        assert len(samples) >= 25  # ~36 frames at 60 Hz
+        samples = collect(tr, 0.6, at_least=25)  # ~36 frames at 60 Hz in 0.6 s
+        assert len(samples) >= 25
         frames = [s.frame for s in samples]
         assert frames == sorted(set(frames))  # each frame once, in order
         for s in samples:
@@ -112,12 +122,13 @@ def test_samples_in_marker_frame_with_frame_times(rom: str) -> None:
         tr.latest()
 
 
+@pytest.mark.wallclock
 def test_missing_stray_and_missing_marker_are_invalid(rom: str) -> None:
     src = ClockedSource()
     emu = VegaEmulator(src).start()
     tr = NdiTracker(*emu.address, WallClock(), NdiTrackerParams(rom_path=rom))
     try:
-        assert tr.wait_connected(3.0), tr.last_error
+        assert tr.wait_connected(DEADLINE_S), tr.last_error
         assert wait_for(lambda: (s := tr.latest()) is not None and s.valid)
         src.occluded.set()
         assert wait_for(lambda: not latest(tr).valid)
@@ -133,13 +144,14 @@ def test_missing_stray_and_missing_marker_are_invalid(rom: str) -> None:
         emu.stop()
 
 
+@pytest.mark.wallclock
 def test_reconnects_after_the_tracker_restarts(rom: str) -> None:
     src = ClockedSource()
     emu = VegaEmulator(src).start()
     host, port = emu.address
     tr = NdiTracker(host, port, WallClock(), NdiTrackerParams(rom_path=rom, reconnect_s=0.05))
     try:
-        assert tr.wait_connected(3.0)
+        assert tr.wait_connected(DEADLINE_S)
         assert wait_for(lambda: tr.latest() is not None)
         emu.stop()
         assert wait_for(lambda: not tr.connected.is_set())
@@ -150,7 +162,7 @@ def test_reconnects_after_the_tracker_restarts(rom: str) -> None:
         assert tr.latest() is frozen  # no new frames while disconnected
         emu2 = VegaEmulator(src, host, port).start()
         try:
-            assert wait_for(lambda: tr.connected.is_set(), 5.0), tr.last_error
+            assert wait_for(lambda: tr.connected.is_set()), tr.last_error
             assert wait_for(lambda: latest(tr).frame > frozen.frame)
             assert tr.counts["connects"] == 2
         finally:
@@ -159,6 +171,7 @@ def test_reconnects_after_the_tracker_restarts(rom: str) -> None:
         tr.close()
 
 
+@pytest.mark.wallclock
 def test_wrong_device_is_refused(rom: str) -> None:
     emu = VegaEmulator(ClockedSource(), params=VegaEmulatorParams()).start()
     emu._cmd_ver = lambda args: ascii_reply("Aurora\n")  # type: ignore[method-assign]

@@ -47,23 +47,50 @@ def test_arc_functions_are_smooth_through_zero() -> None:
     assert abs(c[2] - c[3]) < 1e-6 and abs(da[2] - da[3]) < 1e-6 and abs(db[2] - db[3]) < 1e-6
 
 
+N_ARCS, N_RODS = 6, 5
+
+
+def _arrays(shape: int | tuple[int, ...], lo: float, hi: float) -> st.SearchStrategy[np.ndarray]:
+    n = int(np.prod(shape))
+    elements = st.floats(lo, hi, allow_nan=False, allow_subnormal=False)
+    return st.lists(elements, min_size=n, max_size=n).map(lambda x: np.reshape(x, shape))
+
+
+def _normals(shape: int | tuple[int, ...], sigma: float = 1.0) -> st.SearchStrategy[np.ndarray]:
+    return _arrays(shape, -4.0 * sigma, 4.0 * sigma)  # N(0, σ) within 4σ
+
+
 @settings(max_examples=25, deadline=None)
-@given(st.integers(min_value=0, max_value=10_000))
-def test_gradient_matches_finite_differences(seed: int) -> None:
-    rng = np.random.default_rng(seed)
-    n, m = 6, 5
+@given(
+    arc_length=_arrays(N_ARCS, 5.0, 20.0),
+    gap=_arrays(N_ARCS, 0.0, 20.0),
+    EI=_arrays(N_ARCS, 1e3, 1e4),
+    G=_normals((N_RODS, 2 * N_ARCS)),
+    k_axial=_arrays(N_RODS, 10.0, 100.0),
+    w=_normals((N_ARCS, 2), 0.3),
+    a=_normals(N_RODS),
+    F=_normals((N_ARCS, 2, 3)),
+)
+def test_gradient_matches_finite_differences(
+    arc_length: np.ndarray,
+    gap: np.ndarray,
+    EI: np.ndarray,
+    G: np.ndarray,
+    k_axial: np.ndarray,
+    w: np.ndarray,
+    a: np.ndarray,
+    F: np.ndarray,
+) -> None:
+    n = N_ARCS
     chain = ElasticChain(
         ChainSpec(
-            arc_length_mm=rng.uniform(5, 20, n),
-            gap_mm=rng.uniform(0, 20, n),
-            arc_EI_Nmm2=rng.uniform(1e3, 1e4, n),
-            G=rng.normal(size=(m, 2 * n)),
-            k_axial_N_mm=rng.uniform(10, 100, m),
+            arc_length_mm=arc_length,
+            gap_mm=gap,
+            arc_EI_Nmm2=EI,
+            G=G,
+            k_axial_N_mm=k_axial,
         )
     )
-    w = rng.normal(size=(n, 2)) * 0.3
-    a = rng.normal(size=m)
-    F = rng.normal(size=(n, 2, 3))
     g = chain.gradient(w, a, F)
     h = 1e-6
     fd = np.empty(2 * n)

@@ -209,6 +209,7 @@ def test_truth_snapshot_and_backbone() -> None:
     assert tr.tip_load_g == 100.0 and tr.t_s == 0.0
 
 
+@pytest.mark.wallclock
 def test_realtime_runner_follows_the_wall_clock() -> None:
     robot = SimulatedRobot(NOMINAL)
     with RealtimeRunner(robot, rate_hz=200.0) as runner:
@@ -216,8 +217,13 @@ def test_realtime_runner_follows_the_wall_clock() -> None:
         m = robot.link.read_state().positions + np.array([0, 2.0, 0, 0, 0, 0])
         robot.link.send_setpoints(m, t0)
         runner.clock.sleep_until(t0 + 0.3)
-        time.sleep(0.05)
-        assert robot.t_s >= 0.25
+        # The plant is stepped up to the wall clock, never beyond it; a busy machine may
+        # hold the runner's thread back for a while, but it catches up.
+        deadline = time.monotonic() + 10.0
+        while robot.t_s < t0 + 0.3:
+            assert time.monotonic() < deadline, robot.t_s
+            time.sleep(0.005)
+        assert robot.t_s <= runner.clock.now_s()
         s = robot.tracker.latest()
         assert s is not None
     assert runner.error is None

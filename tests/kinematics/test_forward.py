@@ -75,7 +75,68 @@ def test_psi_chi_round_trip() -> None:
     psi = rng.uniform([-3, 0, 0.01, -3, 0.01, -3], [3, 200, 1.5, 3, 1.5, 3], size=(50, 6))
     back = k.chi_to_psi(k.psi_to_chi(psi))
     assert np.allclose(back, psi, atol=1e-12)
-    assert np.allclose(k.tip_position(P, psi[0]), k.tip_position_chi(P, k.psi_to_chi(psi[0])))
+
+
+def _planar_arc(length: float, start: float, bend: float) -> np.ndarray:
+    """Chord of a circular arc in the bending plane, by hand: (along the bending direction,
+    along the feed axis) for an arc of ``length`` whose tangent turns from ``start`` to
+    ``start + bend`` (angles from the feed axis): L/θ (cos α0 − cos α1, sin α1 − sin α0)."""
+    if bend == 0.0:
+        return length * np.array([math.sin(start), math.cos(start)])
+    end = start + bend
+    return (
+        length / bend * np.array([math.cos(start) - math.cos(end), math.sin(end) - math.sin(start)])
+    )
+
+
+# Ψ = [φ, d, θ1, δ1, θ2, δ2] with both bends in one plane (δ2 = δ1 or δ1 + π, or a straight
+# segment), so the whole arm is a planar chain of two arcs and three straight pieces.
+HAND_CASES = [
+    (0.0, 0.0, 0.0, 0.0, 0.0, 0.0),  # straight: the tip on the feed axis at L1 + Ln + L2 + Lg
+    (1.1, 37.0, 0.0, 2.0, 0.0, -1.0),  # straight: φ and δ change nothing, d feeds along z
+    (0.0, 20.0, math.pi / 2, 0.0, 0.0, 0.0),  # a quarter circle toward +x, the rest straight
+    (0.0, 20.0, 0.0, 0.0, math.pi / 2, math.pi / 2),  # segment 2 alone, toward -y (δ = π/2)
+    (0.4, 60.0, 0.7, -2.5, 0.0, 1.0),  # segment 1 alone in an oblique plane, rotated stem
+    (-2.0, 10.0, 0.6, 0.9, 1.2, 0.9),  # both segments bending the same way
+    (0.3, 45.0, 1.0, 0.2, 0.4, 0.2 + math.pi),  # segment 2 bending back (S-curve in one plane)
+]
+
+
+@pytest.mark.parametrize("psi", HAND_CASES)
+def test_tip_position_matches_hand_computed_arc_geometry(psi: tuple[float, ...]) -> None:
+    # Independent of kinematics.arc: planar circle geometry. The tangent starts along the
+    # feed axis ẑ and turns by θ1 over segment 1, then by ±θ2 over segment 2 (− when δ2 is
+    # δ1 + π); the bending direction is (cos δ, −sin δ) in the stem frame (eq. 1, printed
+    # sign of y), then the stem is turned by φ about ẑ and fed by d.
+    phi, d, th1, de1, th2, de2 = psi
+    de = de1 if th1 != 0.0 else de2
+    sign = 1.0 if th1 == 0.0 or th2 == 0.0 or math.isclose(de2, de1) else -1.0
+    t2 = sign * th2
+    reach = np.zeros(2)  # (along the bending direction, along ẑ)
+    reach += _planar_arc(P.L1_mm, 0.0, th1)
+    reach += _planar_arc(P.Ln_mm, th1, 0.0)
+    reach += _planar_arc(P.L2_mm, th1, t2)
+    reach += _planar_arc(P.Lg_mm, th1 + t2, 0.0)
+    bend_dir = np.array([math.cos(de), -math.sin(de)])
+    xy = reach[0] * bend_dir
+    c, s = math.cos(phi), math.sin(phi)
+    want = np.array([c * xy[0] - s * xy[1], s * xy[0] + c * xy[1], d + reach[1]])
+    got = k.tip_position(P, np.array(psi))
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    # The batched path (NumPy, not the compiled kernel) gives the same point.
+    np.testing.assert_allclose(k.tip_position(P, np.array([psi]))[0], want, atol=1e-9)
+
+
+def test_hand_geometry_of_the_quarter_circle() -> None:
+    # Spelled out for one case: θ1 = π/2 toward +x (δ1 = 0), φ = 0, d = 20 mm. Segment 1
+    # ends at L1/θ (1 − cos θ, 0, sin θ) = (2 L1/π, 0, 2 L1/π) with its tangent along +x,
+    # so Ln + L2 + Lg continue along +x: with the defaults (80, 30, 20, 15 mm) the tip is at
+    # (50.93 + 65, 0, 20 + 50.93) mm.
+    r = 2 * P.L1_mm / math.pi
+    want = np.array([r + P.Ln_mm + P.L2_mm + P.Lg_mm, 0.0, 20.0 + r])
+    assert np.allclose(want, [115.9296, 0.0, 70.9296], atol=1e-4)
+    got = k.tip_position(P, np.array([0.0, 20.0, math.pi / 2, 0.0, 0.0, 0.0]))
+    np.testing.assert_allclose(got, want, atol=1e-9)
 
 
 def test_vectorised_matches_single() -> None:

@@ -5,7 +5,10 @@ rows through the motor map."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
+from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from qp import Rows, StepLimits
@@ -107,3 +110,93 @@ def random_chi_inside(rng: np.random.Generator, scale: float = 1.0) -> NDArray[n
             break
     centre = np.array([0.0, 30.0, 0.0, 0.0, 0.0, 0.0])
     return centre + scale * (chi - centre)
+
+
+# --- the same draws as Hypothesis strategies (so a failing example shrinks) ---------------
+#
+# Uniform draws keep their ranges; a normal N(0, σ) is drawn from [-4σ, 4σ].
+
+
+_POSITION_ROWS = position_rows()
+
+
+def floats(lo: float, hi: float) -> st.SearchStrategy[float]:
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False, allow_subnormal=False)
+
+
+def vectors(shape: int | tuple[int, ...], lo: float, hi: float) -> st.SearchStrategy[Any]:
+    # A list, not hypothesis.extra.numpy.arrays: the same shrinking, ~35 % less drawing time.
+    n = int(np.prod(shape))
+    return st.lists(floats(lo, hi), min_size=n, max_size=n).map(
+        lambda x: np.array(x, dtype=float).reshape(shape)
+    )
+
+
+def normals(shape: int | tuple[int, ...], sigma: float) -> st.SearchStrategy[Any]:
+    return vectors(shape, -4.0 * sigma, 4.0 * sigma)
+
+
+_JACOBIAN_SIGMA = np.array([30.0, 0.05, 80.0, 80.0, 80.0, 80.0])
+_JACOBIAN_MEAN = np.zeros((3, 6))
+_JACOBIAN_MEAN[2, 1] = 1.0  # the feed moves the tip along z
+
+
+def jacobians() -> st.SearchStrategy[NDArray[np.float64]]:
+    """:func:`random_jacobian`'s magnitudes: φ column N(0, 30), d column ẑ + N(0, 0.05),
+    bending columns N(0, 80) (one array of standard normals, scaled by column)."""
+    return normals((3, 6), 1.0).map(lambda z: _JACOBIAN_MEAN + z * _JACOBIAN_SIGMA)
+
+
+def pull_inside(rows: Rows, chi: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``chi`` if it meets every row, else its bending part (χ[2:]) scaled toward straight
+    until it does, to just inside the first row it meets. The rows on the bending part must
+    not involve φ or d and must hold when straight, as the manipulator's do."""
+    v = rows.A @ chi
+    if ((v >= rows.lower) & (v <= rows.upper)).all():
+        return chi
+    bend = np.abs(rows.A[:, 2:]).sum(axis=1) > 0.0
+    assert (rows.A[bend, :2] == 0.0).all()
+    assert (rows.lower[bend] <= 0.0).all() and (rows.upper[bend] >= 0.0).all()
+    assert ((v[~bend] >= rows.lower[~bend]) & (v[~bend] <= rows.upper[~bend])).all()
+    vb, lo, hi = v[bend], rows.lower[bend], rows.upper[bend]
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        room = np.where(vb > 0.0, hi / vb, np.where(vb < 0.0, lo / vb, np.inf))
+    out = chi.copy()
+    out[2:] *= min(1.0, float(room.min())) * (1.0 - 1e-9)
+    return out
+
+
+def chis_inside(
+    rows: Rows | None = None,
+    box: tuple[tuple[float, float], tuple[float, float], float] = (
+        PHI_RANGE_RAD,
+        D_RANGE_MM,
+        THETA_MAX_RAD,
+    ),
+) -> st.SearchStrategy[NDArray[np.float64]]:
+    """:func:`random_chi_inside`'s box (φ, d ranges, |u| components ≤ θ_max), pulled inside
+    ``rows`` (:func:`position_rows` by default) by :func:`pull_inside` instead of rejected."""
+    (phi_lo, phi_hi), (d_lo, d_hi), th = box
+    mid = np.array([0.5 * (phi_lo + phi_hi), 0.5 * (d_lo + d_hi), 0.0, 0.0, 0.0, 0.0])
+    half = np.array([0.5 * (phi_hi - phi_lo), 0.5 * (d_hi - d_lo), th, th, th, th])
+    rows_ = _POSITION_ROWS if rows is None else rows
+    # One array in [-1, 1], so an example shrinks toward the middle of the box (straight).
+    return vectors(6, -1.0, 1.0).map(lambda x: pull_inside(rows_, mid + x * half))
+
+
+def push_out(
+    chi: NDArray[np.float64], scale: float, centre: NDArray[np.float64] | None = None
+) -> NDArray[np.float64]:
+    """As in :func:`random_chi_inside`: scaled about ``centre`` (by default φ = 0, d in the
+    middle of its range, straight); scale > 1 pushes it out."""
+    c = np.array([0.0, 30.0, 0.0, 0.0, 0.0, 0.0]) if centre is None else centre
+    return c + scale * (chi - c)
+
+
+@st.composite
+def directions(draw: st.DrawFn) -> NDArray[np.float64]:
+    """A unit vector in 3-D (uniform on the sphere: z and the azimuth uniform)."""
+    z = draw(floats(-1.0, 1.0))
+    az = draw(floats(-np.pi, np.pi))
+    r = np.sqrt(max(0.0, 1.0 - z * z))
+    return np.array([r * np.cos(az), r * np.sin(az), z])

@@ -38,6 +38,9 @@ def _reference(p: Problem) -> np.ndarray:
     return np.asarray(x)
 
 
+PREV_SCALE = np.array([1, 10, 1, 1, 1, 1])
+
+
 def _random_problem(seed: int, accel: bool) -> Problem:
     rng = np.random.default_rng(seed)
     w = Weights(
@@ -48,16 +51,34 @@ def _random_problem(seed: int, accel: bool) -> Problem:
     J = R.random_jacobian(rng)
     chi = R.random_chi_inside(rng, float(rng.uniform(0.5, 1.0)))
     v = rng.normal(0, 1, 3) * 10 ** rng.uniform(0, 3)
-    prev = rng.normal(0, 0.2, 6) * np.array([1, 10, 1, 1, 1, 1])
+    prev = rng.normal(0, 0.2, 6) * PREV_SCALE
     dt = float(rng.uniform(0.0005, 0.02))
     lim = R.limits(accel=accel, margin_time_s=float(rng.choice([0.0, 0.05])))
     return build(J, v, chi, prev, dt, lim, w)
 
 
+@st.composite
+def problems(draw: st.DrawFn) -> Problem:
+    """The draws of :func:`_random_problem` as a strategy (normals within ±4σ), with and
+    without the acceleration box."""
+    accel = draw(st.booleans())
+    w = Weights(
+        task_weight=tuple(draw(R.vectors(3, 0.2, 2.0))),
+        damping=10 ** draw(R.floats(-4.0, 0.0)),
+        smoothing=draw(st.one_of(st.just(0.0), R.floats(0.0, 1.0))),
+    )
+    J = draw(R.jacobians())
+    chi = R.push_out(draw(R.chis_inside()), draw(R.floats(0.5, 1.0)))
+    v = draw(R.normals(3, 1.0)) * 10 ** draw(R.floats(0.0, 3.0))
+    prev = draw(R.normals(6, 0.2)) * PREV_SCALE
+    dt = draw(R.floats(0.0005, 0.02))
+    lim = R.limits(accel=accel, margin_time_s=draw(st.sampled_from([0.0, 0.05])))
+    return build(J, v, chi, prev, dt, lim, w)
+
+
 @settings(max_examples=120, deadline=None)
-@given(seed=st.integers(0, 2**31), accel=st.booleans())
-def test_every_backend_agrees_with_the_reference(seed: int, accel: bool) -> None:
-    p = _random_problem(seed, accel)
+@given(problems())
+def test_every_backend_agrees_with_the_reference(p: Problem) -> None:
     ref = _reference(p)
     for name, solver in SOLVERS.items():
         res = solver.solve(p)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import qp_test_rows as R
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -33,7 +34,10 @@ def _close(a: np.ndarray, b: np.ndarray) -> None:
 
 @settings(max_examples=150, deadline=None)
 @given(
-    seed=st.integers(0, 2**32 - 1),
+    J=R.jacobians(),
+    inside=R.chis_inside(),
+    v=R.normals(3, 20.0),
+    prev=R.normals(6, 0.5),
     scale=st.sampled_from([0.5, 1.0, 1.3]),
     accel=st.booleans(),
     margin=st.sampled_from([0.0, 0.05]),
@@ -41,16 +45,20 @@ def _close(a: np.ndarray, b: np.ndarray) -> None:
     which=st.sampled_from([0, 1]),
 )
 def test_build_matches_the_numpy_reference(
-    seed: int, scale: float, accel: bool, margin: float, dt: float, which: int
+    J: np.ndarray,
+    inside: np.ndarray,
+    v: np.ndarray,
+    prev: np.ndarray,
+    scale: float,
+    accel: bool,
+    margin: float,
+    dt: float,
+    which: int,
 ) -> None:
     # Inside and outside the limits (scale 1.3), with and without the acceleration box (so
     # the braking branch is taken too), both cost variants.
-    rng = np.random.default_rng(seed)
     limits = R.limits(accel=accel, margin_time_s=margin)
-    J = R.random_jacobian(rng)
-    chi = R.random_chi_inside(rng, scale)
-    v = rng.normal(0.0, 20.0, 3)
-    prev = rng.normal(0.0, 0.5, 6)
+    chi = R.push_out(inside, scale)
     got = build(J, v, chi, prev, dt, limits, WEIGHTS[which])
     want = build(J, v, chi, prev, dt, limits, WEIGHTS[which], reference=True)
     assert got.valid and want.valid
@@ -60,22 +68,30 @@ def test_build_matches_the_numpy_reference(
     assert got.names == want.names and got.hard_names == want.hard_names
 
 
+# Hypothesis draws rates as small as 1e-308 too: np.where evaluates both of its branches,
+# so dividing by them overflows in the branch that is thrown away.
+@pytest.mark.filterwarnings("ignore:overflow encountered in divide:RuntimeWarning")
 @settings(max_examples=150, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), spread=st.sampled_from([0.1, 5.0, 200.0]))
-def test_check_matches_the_numpy_slacks(seed: int, spread: float) -> None:
+@given(
+    J=R.jacobians(),
+    v=R.normals(3, 20.0),
+    chi=R.chis_inside(),
+    prev=R.normals(6, 0.5),
+    x_unit=R.normals(6, 1.0),
+    spread=st.sampled_from([0.1, 5.0, 200.0]),
+)
+def test_check_matches_the_numpy_slacks(
+    J: np.ndarray,
+    v: np.ndarray,
+    chi: np.ndarray,
+    prev: np.ndarray,
+    x_unit: np.ndarray,
+    spread: float,
+) -> None:
     # The compiled clip and slacks equal the NumPy ones; so do the verdict and the names.
-    rng = np.random.default_rng(seed)
     limits = R.limits(accel=True)
-    problem = build(
-        R.random_jacobian(rng),
-        rng.normal(0.0, 20.0, 3),
-        R.random_chi_inside(rng, 1.0),
-        rng.normal(0.0, 0.5, 6),
-        0.002,
-        limits,
-        Weights(),
-    )
-    x_raw = rng.normal(0.0, spread, 6)
+    problem = build(J, v, chi, prev, 0.002, limits, Weights())
+    x_raw = x_unit * spread
     x = np.minimum(np.maximum(x_raw, problem.l[:6]), problem.u[:6])
     _, _, worst = _worst_slack(problem, x)
     check = check_and_repair(problem, x_raw)
@@ -92,21 +108,22 @@ def test_check_matches_the_numpy_slacks(seed: int, spread: float) -> None:
 
 
 @settings(max_examples=150, deadline=None)
-@given(seed=st.integers(0, 2**32 - 1), speed=st.sampled_from([1.0, 30.0, 300.0]))
-def test_free_minimiser_is_the_qp_solution_when_no_row_binds(seed: int, speed: float) -> None:
+@given(
+    J=R.jacobians(),
+    v_unit=R.normals(3, 1.0),
+    chi=R.chis_inside(),
+    prev=R.normals(6, 0.5),
+    speed=st.sampled_from([1.0, 30.0, 300.0]),
+    odd=st.booleans(),
+)
+def test_free_minimiser_is_the_qp_solution_when_no_row_binds(
+    J: np.ndarray, v_unit: np.ndarray, chi: np.ndarray, prev: np.ndarray, speed: float, odd: bool
+) -> None:
     # Against an independent solve (DAQP through qpsolvers, which takes no shortcut): when
     # the unconstrained minimiser meets every row it is the solution; when it does not,
-    # the shortcut declines (slow references push rows into play).
-    rng = np.random.default_rng(seed)
-    problem = build(
-        R.random_jacobian(rng),
-        rng.normal(0.0, speed, 3),
-        R.random_chi_inside(rng, 1.0),
-        rng.normal(0.0, 0.5, 6),
-        0.002,
-        R.limits(accel=bool(seed % 2)),
-        WEIGHTS[seed % 2],
-    )
+    # the shortcut declines (slow references push rows into play). With the acceleration
+    # box and the second cost, or neither.
+    problem = build(J, v_unit * speed, chi, prev, 0.002, R.limits(accel=odd), WEIGHTS[int(odd)])
     x, free = free_minimiser(problem.P, problem.q, problem.A, problem.l, problem.u)
     x_unc = np.linalg.solve(problem.P, -problem.q)
     ax = problem.A @ x_unc

@@ -33,74 +33,71 @@ def _assert_safe(pos: Rows, vel: Rows, chi: np.ndarray, chi_dot: np.ndarray, dt:
     assert (rate <= vel.upper + 1e-9).all() and (rate >= vel.lower - 1e-9).all()
 
 
-def _request(rng: np.random.Generator) -> np.ndarray:
-    direction = rng.normal(size=3)
-    return direction / np.linalg.norm(direction) * NORMAL_SPEED_MM_S * rng.uniform(0.0, 100.0)
+# Any direction, up to 100x the normal speed.
+requests = st.builds(
+    lambda direction, speed: direction * speed,
+    R.directions(),
+    R.floats(0.0, 100.0 * NORMAL_SPEED_MM_S),
+)
 
 
 @settings(max_examples=150, deadline=None)
 @given(
-    seed=st.integers(0, 2**31),
+    inside=R.chis_inside(),
     scale=st.sampled_from([0.3, 0.9, 1.0, 1.002, 1.02]),
+    J=R.jacobians(),
+    request=requests,
+    prev=st.builds(np.multiply, R.normals(6, 1.0), st.just(np.array([0.5, 10, 1, 1, 1, 1]))),
     dt=st.floats(0.0005, 0.02),
     accel=st.booleans(),
     margin=st.sampled_from([0.0, 0.05]),
 )
 def test_step_never_leaves_a_limit_test_rows(
-    seed: int, scale: float, dt: float, accel: bool, margin: float
+    inside: np.ndarray,
+    scale: float,
+    J: np.ndarray,
+    request: np.ndarray,
+    prev: np.ndarray,
+    dt: float,
+    accel: bool,
+    margin: float,
 ) -> None:
-    rng = np.random.default_rng(seed)
     lim = R.limits(accel=accel, margin_time_s=margin)
-    chi = R.random_chi_inside(rng, scale)
-    prev = rng.normal(0.0, 1.0, 6) * np.array([0.5, 10, 1, 1, 1, 1])
-    p = build(R.random_jacobian(rng), _request(rng), chi, prev, dt, lim, Weights())
+    chi = R.push_out(inside, scale)
+    p = build(J, request, chi, prev, dt, lim, Weights())
     for name, solver in SOLVERS.items():
         res = solver.solve(p)
         assert res.status in (Status.OK, Status.LIMITED, Status.SCALED), (name, res)
         _assert_safe(lim.position, lim.velocity, chi, res.chi_dot, dt)
 
 
-def _kin_chi(rng: np.random.Generator, scale: float) -> np.ndarray:
-    """A configuration inside the real limits (rejection sampling), pushed out by scale."""
-    lo_phi, hi_phi = PARAMS.phi_range_rad
-    lo_d, hi_d = PARAMS.d_range_mm
-    th = PARAMS.theta_max_rad
-    while True:
-        chi = np.array(
-            [
-                rng.uniform(lo_phi, hi_phi),
-                rng.uniform(lo_d, hi_d),
-                *rng.uniform(-th[0], th[0], 2),
-                *rng.uniform(-th[1], th[1], 2),
-            ]
-        )
-        v = KIN_POS.A @ chi
-        if ((v >= KIN_POS.lower) & (v <= KIN_POS.upper)).all():
-            break
-    centre = np.array([0.5 * (lo_phi + hi_phi), 0.5 * (lo_d + hi_d), 0, 0, 0, 0])
-    return centre + scale * (chi - centre)
+# A configuration inside the real limits: the box of φ, d and |u_t| ≤ θ_max (both segments'
+# θ_max are equal), pulled inside the limit rows.
+assert PARAMS.theta_max_rad[0] == PARAMS.theta_max_rad[1]
+KIN_BOX = (PARAMS.phi_range_rad, PARAMS.d_range_mm, PARAMS.theta_max_rad[0])
+KIN_CENTRE = np.array([0.5 * sum(PARAMS.phi_range_rad), 0.5 * sum(PARAMS.d_range_mm), 0, 0, 0, 0])
 
 
 @settings(max_examples=60, deadline=None)
 @given(
-    seed=st.integers(0, 2**31),
+    inside=R.chis_inside(KIN_POS, KIN_BOX),
     scale=st.sampled_from([0.5, 1.0, 1.005]),
+    request=requests,
+    prev=R.normals(6, 0.5),
     dt=st.floats(0.0005, 0.02),
     accel=st.booleans(),
 )
 def test_step_never_leaves_a_limit_real_kinematics(
-    seed: int, scale: float, dt: float, accel: bool
+    inside: np.ndarray, scale: float, request: np.ndarray, prev: np.ndarray, dt: float, accel: bool
 ) -> None:
-    rng = np.random.default_rng(seed)
     lim = StepLimits(
         position=KIN_POS,
         velocity=KIN_VEL,
         accel_max=(5.0, 100.0, 5.0, 5.0, 5.0, 5.0) if accel else None,
     )
-    chi = _kin_chi(rng, scale)
+    chi = R.push_out(inside, scale, KIN_CENTRE)
     J = kinematics.position_jacobian_chi(PARAMS, chi)
-    prev = rng.normal(0.0, 0.5, 6)
-    p = build(J, _request(rng), chi, prev, dt, lim, Weights())
+    p = build(J, request, chi, prev, dt, lim, Weights())
     q_before = ACT @ chi
     for name, solver in SOLVERS.items():
         res = solver.solve(p)

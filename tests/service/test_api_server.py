@@ -15,6 +15,9 @@ from websockets.sync.client import connect
 
 from service.api.client import ApiError, Client, MotionError
 
+# A real server process whose loop runs on the wall clock: waits poll until a deadline.
+pytestmark = pytest.mark.wallclock
+
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
@@ -197,7 +200,12 @@ def test_servo_stream_follows_then_rests_when_the_client_vanishes(
         stream.send(p0 + (target - p0) * min(1.0, (k + 1) / 20))
         time.sleep(0.01)
     time.sleep(0.3)
-    assert np.allclose(client.goal_cp(), target, atol=1e-9)
+    # Every target is taken in order (however late a busy machine lets the server read them):
+    # the goal ends on the last one.
+    deadline = time.monotonic() + 10.0
+    while not np.allclose(client.goal_cp(), target, atol=1e-9):
+        assert time.monotonic() < deadline, client.goal_cp() - target
+        time.sleep(0.02)
     stream.ws.close()  # the client goes away mid-stream
     st = wait_mode(client, "hold", timeout_s=5.0)
     assert st["state"] == "ENABLED"
@@ -205,7 +213,10 @@ def test_servo_stream_follows_then_rests_when_the_client_vanishes(
     assert np.allclose(sp["velocity_mm_s"], 0.0)
     assert float(np.linalg.norm(np.asarray(sp["position_mm"]) - target)) < 0.5
     stats = client.stats()
-    assert stats["servo_targets_received"] >= 40 and stats["servo_targets_rejected"] >= 2
+    # Each of the 40 was taken or, if a busy machine let them in in a burst (faster than
+    # servo_max_rate_hz), dropped and counted.
+    assert stats["servo_targets_received"] + stats["servo_targets_dropped"] >= 40
+    assert stats["servo_targets_rejected"] >= 2
 
 
 def test_servo_refused_while_disabled(client: Client) -> None:

@@ -13,6 +13,7 @@ from api_harness import start_server
 from service.api.client import Client
 
 
+@pytest.mark.wallclock  # a real server process, its loop on the wall clock
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_stops_motion_and_exits_0(tmp_path: Path, sig: int) -> None:
     server = start_server(tmp_path)

@@ -160,6 +160,7 @@ run_sweep(sweep, {out!r}, workers=1, run=fake_run, validate=validate)
 """
 
 
+@pytest.mark.wallclock  # the sweep is killed while it runs: 3 points in, 9 × 0.15 s to go
 def test_resume_after_a_killed_sweep_loses_and_duplicates_nothing(tmp_path: Path) -> None:
     body = GRID.replace("repeats = 2\n", 'repeats = 2\nset = ["settle_s=0.15"]\n')
     sweep_file = write_files(tmp_path, body)

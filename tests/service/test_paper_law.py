@@ -67,15 +67,16 @@ def test_a_coordinate_at_its_limit_is_frozen_and_the_rest_still_moves() -> None:
 
 
 def test_natural_frequency_from_sag() -> None:
-    from service.config.build import lead_terms, natural_frequency_from_sag_hz
+    from service.config.build import natural_frequency_from_sag_hz
 
     # A spring-mass that sags 19.8 mm under gravity rings at √(g/δ)/2π ≈ 3.54 Hz.
     hz = natural_frequency_from_sag_hz(np.array([0.3, -19.8, 0.5]), [0.0, -1.0, 0.0])
     assert abs(hz - math.sqrt(9810.0 / 19.8) / (2 * math.pi)) < 1e-9
     assert abs(hz - 3.5425994) < 1e-6  # √(9810/19.8) = √495.45 = 22.2587 rad/s; / 2π
-    # Only the sag along gravity counts: the same numbers with gravity along -x sag 0.3 mm
-    # the wrong way (up), which is no sag at all, so the 20 Hz ceiling.
-    assert natural_frequency_from_sag_hz(np.array([0.3, -19.8, 0.5]), [1.0, 0.0, 0.0]) == 20.0
+    # The gravity direction need not be a unit vector; a correction against gravity (the tip
+    # sits higher than the model) is no sag at all: the 20 Hz ceiling.
+    assert natural_frequency_from_sag_hz(np.array([0.3, -19.8, 0.5]), [0.0, -2.0, 0.0]) == hz
+    assert natural_frequency_from_sag_hz(np.array([0.3, -19.8, 0.5]), [0.0, 1.0, 0.0]) == 20.0
     assert natural_frequency_from_sag_hz(np.zeros(3), [0.0, -1.0, 0.0]) == 20.0
     # A sag of 500 mm would ring at √(9810/500)/2π = 0.70 Hz: clipped to the 1 Hz floor.
     assert natural_frequency_from_sag_hz(np.array([0.0, -500.0, 0.0]), [0.0, -1.0, 0.0]) == 1.0

@@ -22,20 +22,31 @@ ROWS = k.limit_rows(P)
 SPEED = k.motor_speed_rows(P)
 
 
-def _random_chi(rng: np.random.Generator, scale: float) -> np.ndarray:
-    th = np.array(P.theta_max_rad) * scale
-    u1 = rng.uniform(-1, 1, 2) * th[0]
-    u2 = rng.uniform(-1, 1, 2) * th[1]
-    return np.array([rng.uniform(-3.3, 3.3), rng.uniform(-10, 210), *u1, *u2])
+def _arrays(lo: float, hi: float, n: int) -> st.SearchStrategy[np.ndarray]:
+    elements = st.floats(lo, hi, allow_nan=False, allow_subnormal=False)
+    return st.lists(elements, min_size=n, max_size=n).map(np.array)
 
 
+# Hypothesis draws rates as small as 1e-308 too: np.where evaluates both of its branches,
+# so dividing by them overflows in the branch that is thrown away.
+@pytest.mark.filterwarnings("ignore:overflow encountered in divide:RuntimeWarning")
 @settings(max_examples=300, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.floats(0.0005, 0.02), st.floats(0.5, 1.1))
-def test_governed_step_never_leaves_a_limit(seed: int, dt: float, scale: float) -> None:
-    rng = np.random.default_rng(seed)
-    chi = _random_chi(rng, scale)
+@given(
+    phi=st.floats(-3.3, 3.3, allow_subnormal=False),
+    d=st.floats(-10.0, 210.0, allow_subnormal=False),
+    u=_arrays(-1.0, 1.0, 4),  # times θ_max · scale
+    v=_arrays(-4.0, 4.0, 6),  # N(0, 1) within 4σ
+    speed=st.floats(0.0, 1.0, allow_subnormal=False),
+    dt=st.floats(0.0005, 0.02),
+    scale=st.floats(0.5, 1.1),
+)
+def test_governed_step_never_leaves_a_limit(
+    phi: float, d: float, u: np.ndarray, v: np.ndarray, speed: float, dt: float, scale: float
+) -> None:
+    th = np.array(P.theta_max_rad) * scale
+    chi = np.array([phi, d, *(u[:2] * th[0]), *(u[2:] * th[1])])
     # Up to 100x normal speeds in every coordinate.
-    chi_dot = rng.normal(size=6) * np.array([10, 2000, 50, 50, 50, 50]) * rng.uniform(0, 1)
+    chi_dot = v * np.array([10, 2000, 50, 50, 50, 50]) * speed
     g = govern(chi, chi_dot, dt, ROWS, SPEED)
     nxt = chi + g.chi_dot * dt
     before = ROWS.residual(chi)

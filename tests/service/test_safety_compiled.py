@@ -25,16 +25,25 @@ def _numpy_keeps(chi: np.ndarray, chi_dot: np.ndarray, dt: float) -> bool:
     )
 
 
+def _arrays(lo: float, hi: float, n: int) -> st.SearchStrategy[np.ndarray]:
+    elements = st.floats(lo, hi, allow_nan=False, allow_subnormal=False)
+    return st.lists(elements, min_size=n, max_size=n).map(np.array)
+
+
 @settings(max_examples=300, deadline=None)
 @given(
-    seed=st.integers(0, 2**32 - 1),
+    phi=st.floats(-3.5, 3.5, allow_subnormal=False),
+    d=st.floats(-5.0, 110.0, allow_subnormal=False),
+    u=_arrays(-1.0, 1.0, 4),  # times bend
+    v=_arrays(-4.0, 4.0, 6),  # N(0, 1) within 4σ, times speed
     bend=st.sampled_from([0.2, 1.0, 1.6]),
     speed=st.sampled_from([0.1, 3.0, 50.0]),
 )
-def test_fast_tests_agree_with_numpy(seed: int, bend: float, speed: float) -> None:
-    rng = np.random.default_rng(seed)
-    chi = np.array([rng.uniform(-3.5, 3.5), rng.uniform(-5.0, 110.0), *rng.uniform(-bend, bend, 4)])
-    chi_dot = rng.normal(0.0, speed, 6)
+def test_fast_tests_agree_with_numpy(
+    phi: float, d: float, u: np.ndarray, v: np.ndarray, bend: float, speed: float
+) -> None:
+    chi = np.array([phi, d, *(u * bend)])
+    chi_dot = v * speed
     dt = 0.002
     fast = step_keeps_rows(
         POS.A, POS.lower, POS.upper, VEL.A, VEL.lower, VEL.upper, chi, chi_dot, dt

@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import pytest
 from ideal_plant import IdealRobot
 from rerun.chunk import RrdReader
 
@@ -43,6 +44,7 @@ class StalledTelemetry(RerunTelemetry):
         self.max_queued = max(self.max_queued, len(self._records))
 
 
+@pytest.mark.wallclock  # times submit() on the wall clock
 def test_a_full_queue_drops_telemetry_never_control(tmp_path: Path) -> None:
     path = tmp_path / "stalled.rrd"
     tel = StalledTelemetry(TelemetryParams(rrd_path=str(path), queue_size=50), P)
