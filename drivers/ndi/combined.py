@@ -22,6 +22,7 @@ import struct
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
 
 __all__ = [
     "ERRORS",
@@ -137,33 +138,21 @@ def fmt_fixed(value: float, digits: int, scale: float) -> str:
 
 
 def quat_from_matrix(R: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Unit quaternion (q0, qx, qy, qz), q0 ≥ 0, of a rotation matrix."""
-    m = np.asarray(R, dtype=float)
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * math.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    qa = np.array(q)
-    qa /= np.linalg.norm(qa)
-    return -qa if qa[0] < 0.0 else qa
+    """Unit quaternion (q0, qx, qy, qz), q0 ≥ 0, of a rotation matrix.
+
+    NDI sends the scalar first; SciPy's ``as_quat`` puts it last, hence the reorder. The
+    sign is fixed to q0 ≥ 0 (q and -q are the same rotation) so that a pose encodes one way.
+    """
+    x, y, z, w = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat()
+    q = np.array([w, x, y, z])
+    return -q if q[0] < 0.0 else q
 
 
 def quat_to_matrix(q: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Rotation matrix of a quaternion (q0, qx, qy, qz) (normalised first)."""
-    w, x, y, z = np.asarray(q, dtype=float) / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """Rotation matrix of a quaternion (q0, qx, qy, qz), scalar first as NDI sends it.
+
+    SciPy normalises the quaternion (and refuses a zero one).
+    """
+    w, x, y, z = np.asarray(q, dtype=float)
+    matrix: NDArray[np.float64] = Rotation.from_quat([x, y, z, w]).as_matrix()
+    return matrix

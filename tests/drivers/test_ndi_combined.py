@@ -101,6 +101,18 @@ def test_quaternion_round_trip(q: list[float]) -> None:
     np.testing.assert_allclose(quat_to_matrix(qa), R, atol=1e-12)
 
 
+def test_quaternions_are_scalar_first_with_a_non_negative_scalar() -> None:
+    # 90° about z: NDI's (q0, qx, qy, qz) = (cos 45°, 0, 0, sin 45°), not SciPy's scalar-last.
+    Rz = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    h = np.sqrt(0.5)
+    np.testing.assert_allclose(quat_from_matrix(Rz), [h, 0.0, 0.0, h], atol=1e-12)
+    np.testing.assert_allclose(quat_to_matrix(np.array([h, 0.0, 0.0, h])), Rz, atol=1e-12)
+    # 270° about z has q0 < 0 in one of its two forms; the encoder picks q0 ≥ 0.
+    np.testing.assert_allclose(quat_from_matrix(Rz.T), [h, 0.0, 0.0, -h], atol=1e-12)
+    # Not normalised on the wire: the matrix is the same.
+    np.testing.assert_allclose(quat_to_matrix(np.array([2.0, 0.0, 0.0, 2.0])), Rz, atol=1e-12)
+
+
 def _ready(emu: VegaEmulator) -> None:
     for cmd in ("INIT:", "PHRQ:*********1****"):
         emu.reply(line(cmd))
