@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from service.experiments import SweepError, load_sweep
 from service.experiments.spec import point_id
-from service.experiments.tomlwrite import dumps
+from service.experiments.tomlwrite import dumps, value
 
 
 def load(tmp_path: Path, body: str, base: str | None = None):  # type: ignore[no-untyped-def]
@@ -177,3 +177,18 @@ def test_toml_writer_round_trips(data: dict) -> None:  # type: ignore[type-arg]
         return type(a) is type(b) and a == b
 
     assert same(data, back)
+
+
+@settings(max_examples=100, deadline=None)
+@given(_table | st.lists(_table, max_size=2) | _scalar)
+def test_a_single_value_reads_back_as_a_set_item(v: object) -> None:
+    # spec.override writes each varied value inline after "path="; --set parses it back.
+    text = value(v)
+    assert "\n[" not in text  # never a [table] header: the whole value is on the right side
+    assert tomllib.loads(f"v = {text}")["v"] == v
+
+
+def test_none_is_dropped_and_the_header_is_comments() -> None:
+    text = dumps({"a": 1, "b": None, "t": {"x": None, "y": [1, None, 2]}}, "one\ntwo")
+    assert text.startswith("# one\n# two\n")
+    assert tomllib.loads(text) == {"a": 1, "t": {"y": [1, 2]}}
