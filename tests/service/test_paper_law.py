@@ -67,7 +67,7 @@ def test_a_coordinate_at_its_limit_is_frozen_and_the_rest_still_moves() -> None:
 
 
 def test_natural_frequency_from_sag() -> None:
-    from service.config.build import lead_terms, natural_frequency_from_sag_hz
+    from service.config.build import natural_frequency_from_sag_hz
 
     # A spring-mass that sags 19.8 mm under gravity rings at √(g/δ)/2π ≈ 3.54 Hz.
     hz = natural_frequency_from_sag_hz(np.array([0.3, -19.8, 0.5]), [0.0, -1.0, 0.0])
