@@ -180,10 +180,25 @@ def _executor(args: argparse.Namespace) -> Any:
     return make_executor(args.executor, args.workers, args.scheduler)
 
 
+def _resume_command(args: argparse.Namespace, out: Any) -> str:
+    """The ``contiq sweep`` command line that continues an interrupted sweep."""
+    import shlex
+
+    cmd = ["contiq", "sweep", args.sweep, "--resume", "--out", str(out)]
+    if args.executor != "local":
+        cmd += ["--executor", args.executor, "--scheduler", args.scheduler]
+    elif args.workers != 1:
+        cmd += ["--workers", str(args.workers)]
+    cmd += ["--retry-failed"] if args.retry_failed else []
+    cmd += ["--no-report"] if args.no_report else []
+    return shlex.join(cmd)
+
+
 def _cmd_sweep(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from service.experiments import load_sweep, run_sweep, write_report
+    from service.experiments.execute import Interrupted, stop_on_signals
 
     sweep = load_sweep(args.sweep)
     out = Path(args.out or f"out/sweeps/{sweep.name}")
@@ -194,17 +209,19 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
         return 0
     ex = _executor(args)
     try:
-        res = run_sweep(
-            sweep,
-            out,
-            executor=ex,
-            resume=args.resume,
-            retry_failed=args.retry_failed,
-            progress=sys.stderr,
-        )
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: finished points are in {out}; continue with --resume")
-        return 130
+        with stop_on_signals():
+            res = run_sweep(
+                sweep,
+                out,
+                executor=ex,
+                resume=args.resume,
+                retry_failed=args.retry_failed,
+                progress=sys.stderr,
+            )
+    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
+        print(f"\ninterrupted: finished points are in {out}; continue with", flush=True)
+        print(f"  {_resume_command(args, out)}", flush=True)
+        return exc.exit_code if isinstance(exc, Interrupted) else 130
     finally:
         ex.close()
     print(f"  ran {res.ran}, skipped {res.skipped} already done, failed {res.failed}")
@@ -218,6 +235,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from service.experiments import load_sweep, run_tune, write_report
+    from service.experiments.execute import Interrupted, stop_on_signals
 
     logging.getLogger("optuna").setLevel(logging.WARNING)
     sweep = load_sweep(args.sweep, search=True)
@@ -225,16 +243,20 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     print(f"contiq tune {sweep.name}: {args.trials} trials -> {out}", flush=True)
     ex = _executor(args)
     try:
-        res = run_tune(
-            sweep,
-            out,
-            args.trials,
-            executor=ex,
-            workers=args.workers,
-            sampler=args.sampler,
-            seed=args.seed,
-            progress=sys.stderr,
-        )
+        with stop_on_signals():
+            res = run_tune(
+                sweep,
+                out,
+                args.trials,
+                executor=ex,
+                workers=args.workers,
+                sampler=args.sampler,
+                seed=args.seed,
+                progress=sys.stderr,
+            )
+    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
+        print(f"\ninterrupted: the finished trials are in {out}", flush=True)
+        return exc.exit_code if isinstance(exc, Interrupted) else 130
     finally:
         ex.close()
     print(f"  {res.complete} complete, {res.failed} failed trials; Pareto front:")

@@ -6,7 +6,8 @@ The driving process writes every record the moment it arrives (:class:`ResultSto
 
 Executors: :class:`LocalExecutor` (a ``concurrent.futures`` process pool; a worker process
 that dies is replaced, and the points it may have taken with it are rerun one by one so only
-the culprit is marked failed) and :class:`DaskExecutor` (``dask.distributed``; Dask itself
+the culprit is marked failed; an interrupted sweep terminates its workers, and a worker
+whose driver is gone exits by itself) and :class:`DaskExecutor` (``dask.distributed``; Dask itself
 retries work lost with a worker and reports a task that keeps killing workers).
 """
 
@@ -16,14 +17,18 @@ import functools
 import importlib.metadata
 import json
 import multiprocessing
+import os
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -155,8 +160,102 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
+class Interrupted(KeyboardInterrupt):
+    """A stop asked for by a signal (SIGINT or SIGTERM) while :func:`stop_on_signals` is on.
+
+    A ``KeyboardInterrupt`` so that code written for ^C treats SIGTERM the same way.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's convention for a process ended by a signal: 128 + its number."""
+        return 128 + self.signum
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Within: SIGINT and SIGTERM raise :class:`Interrupted` in the main thread.
+
+    SIGTERM's default action ends this process at once, before any ``finally`` could stop the
+    pool, and leaves the workers (and multiprocessing's resource tracker, which lives as long
+    as they hold its pipe) running. As an exception it unwinds through the executor, which
+    terminates its workers. Repeated signals are ignored while that cleanup runs (it is
+    bounded: terminate, join with a timeout, kill); the previous handlers come back on exit.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread may set handlers; the caller stops its pool itself
+        return
+    signums = (signal.SIGINT, signal.SIGTERM)
+    raised = False
+
+    def handler(signum: int, frame: object) -> None:
+        nonlocal raised
+        if not raised:
+            raised = True
+            raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in signums}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    # Reparenting means the driver is gone (even by SIGKILL, which no handler sees): a worker
+    # left behind would otherwise wait on the task queue forever.
+    while os.getppid() == parent_pid:
+        time.sleep(0.5)
+    os._exit(1)
+
+
+def _worker_init(parent_pid: int) -> None:
+    # A ^C at the terminal reaches the whole process group: the driver decides what it means
+    # (it stops the pool); a worker raising KeyboardInterrupt mid-point would only muddle it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _new_pool(workers: int) -> ProcessPoolExecutor:
+    # Spawned, not forked: no inherited threads (numba, the telemetry sink) in the workers.
+    return ProcessPoolExecutor(
+        workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(os.getpid(),),
+    )
+
+
+def _end_pool(pool: ProcessPoolExecutor, *, now: bool) -> None:
+    """Shut ``pool`` down; ``now``: terminate its workers first instead of waiting for the
+    points they run (an interrupted sweep). No worker process is left either way."""
+    procs: list[multiprocessing.process.BaseProcess] = []
+    if now:
+        # ProcessPoolExecutor gets terminate_workers() in Python 3.14; before, its process
+        # table is the only handle on the workers.
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        for proc in procs:
+            proc.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
+    for proc in procs:
+        proc.join(5.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5.0)
+
+
 class LocalExecutor:
-    """A pool of ``workers`` processes on this machine (spawned: no inherited threads)."""
+    """A pool of ``workers`` processes on this machine (spawned: no inherited threads).
+
+    A worker that dies mid-point fails only that point (see :meth:`run`); an exception in the
+    consumer (:class:`Interrupted`, ^C) terminates the workers; a worker whose driver died
+    exits by itself.
+    """
 
     def __init__(self, workers: int = 1) -> None:
         if workers < 1:
@@ -166,15 +265,13 @@ class LocalExecutor:
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context("spawn")
-            )
+            self._pool = _new_pool(self.workers)
         return self._pool
 
-    def _discard_pool(self) -> None:
+    def _discard_pool(self, *, now: bool = False) -> None:
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+            pool, self._pool = self._pool, None
+            _end_pool(pool, now=now)
 
     def run(self, tasks: Sequence[Task]) -> Iterator[PointRecord]:
         # At most `workers` points in flight: when a worker process dies (a segfault,
@@ -202,20 +299,30 @@ class LocalExecutor:
                     self._discard_pool()
                     for task in suspects:
                         yield self._run_alone(task)
-        except BaseException:
+        except GeneratorExit:
+            # The consumer stopped reading: drop what has not started, keep the pool.
             for fut in inflight:
                 fut.cancel()
+            raise
+        except BaseException:
+            # Interrupted (a signal), ^C, or a failure in the consumer: nothing will collect
+            # the points in flight, so end them now rather than wait for them.
+            self._discard_pool(now=True)
             raise
 
     @staticmethod
     def _run_alone(task: Task) -> PointRecord:
-        lone = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        lone = _new_pool(1)
+        finished = False
         try:
-            return lone.submit(evaluate, task).result()
+            rec = lone.submit(evaluate, task).result()
+            finished = True
+            return rec
         except BrokenProcessPool:
+            finished = True
             return failed_record(task, "worker process died while running this point")
         finally:
-            lone.shutdown(wait=True, cancel_futures=True)
+            _end_pool(lone, now=not finished)
 
     def close(self) -> None:
         self._discard_pool()

@@ -1,0 +1,106 @@
+"""``contiq sweep`` stopped by a signal: exit status, the resume command, no process left."""
+
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from exp_helpers import have_sim
+
+ROOT = Path(__file__).resolve().parents[2]
+
+pytestmark = pytest.mark.skipif(
+    not have_sim() or not Path("/proc").is_dir(), reason="needs the simulator and /proc"
+)
+
+BASE = 'version = 1\nname = "tiny"\nsettle_s = 0.0\n'
+# Eight real simulator runs of a 2 mm cube: each a few seconds, so the signal lands mid-sweep.
+SWEEP = """version = 1
+name = "tiny-interrupt"
+base = "base.toml"
+set = ["trajectory.edge_mm=2.0"]
+[parameters]
+"controller.gain_1_s" = [4.0, 6.0, 8.0, 10.0, 12.0, 14.0, 16.0, 18.0]
+"""
+
+
+def group_members(pgid: int) -> list[int]:
+    """Every live process of the process group ``pgid`` (from /proc/PID/stat)."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+        except OSError:
+            continue  # gone meanwhile
+        # "pid (comm) state ppid pgrp ...": comm may hold spaces and parentheses.
+        state, _ppid, pgrp = stat.rpartition(")")[2].split()[:3]
+        if int(pgrp) == pgid and state != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+@pytest.mark.parametrize(
+    ("signum", "to_group", "code"),
+    [(signal.SIGTERM, False, 143), (signal.SIGINT, True, 130), (signal.SIGKILL, False, -9)],
+    ids=[
+        "SIGTERM-to-the-driver",
+        "SIGINT-to-the-group-as-a-terminal-does",
+        "SIGKILL-to-the-driver-the-workers-notice",
+    ],
+)
+def test_a_signal_stops_the_sweep_and_leaves_no_process(
+    tmp_path: Path, signum: int, to_group: bool, code: int
+) -> None:
+    (tmp_path / "base.toml").write_text(BASE, encoding="utf-8")
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(SWEEP, encoding="utf-8")
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "service.cli", "sweep", str(sweep), "--workers", "2"]
+    # Its own session: the process group is the driver's pid and holds whatever it starts.
+    proc = subprocess.Popen(
+        [*cmd, "--out", str(out)],
+        cwd=ROOT,
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    pgid = proc.pid
+    try:
+        deadline = time.monotonic() + 60.0
+        # The driver, its two workers and multiprocessing's resource tracker.
+        while len(group_members(pgid)) < 4:
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the pool did not start"
+            time.sleep(0.05)
+        time.sleep(1.0)  # the workers are inside their first points
+        assert proc.poll() is None, "the sweep ended before the signal"
+        if to_group:
+            os.killpg(pgid, signum)
+        else:
+            os.kill(proc.pid, signum)
+        stdout, stderr = proc.communicate(timeout=30)
+        assert proc.returncode == code, stderr
+        if signum != signal.SIGKILL:  # a killed driver prints nothing
+            resume = shlex.join(
+                ["contiq", "sweep", str(sweep), "--resume", "--out", str(out), "--workers", "2"]
+            )
+            assert resume in stdout.splitlines()[-1], stdout
+        left = group_members(pgid)
+        t_end = time.monotonic() + 10.0
+        while left and time.monotonic() < t_end:
+            time.sleep(0.1)
+            left = group_members(pgid)
+        assert left == [], f"processes left behind: {left}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for pid in group_members(pgid):
+            os.kill(pid, signal.SIGKILL)
