@@ -35,7 +35,7 @@ from drivers.sim import (
     registration_matrix,
 )
 from kinematics import ManipulatorParams
-from service.config.scenario import Scenario, ScenarioError
+from service.config.scenario import Scenario, ScenarioError, validation_message
 from service.control.calibration import CalibrationParams, calibrated_widths
 from service.control.compensation import BacklashCompensationParams
 from service.control.controllers import (
@@ -56,11 +56,7 @@ FEED_LENGTH_MM = 100.0
 
 def _wrap(section: str, exc: Exception) -> ScenarioError:
     if isinstance(exc, ValidationError):
-        parts = []
-        for err in exc.errors():
-            loc = ".".join(str(p) for p in err["loc"])
-            parts.append(f"{section}.{loc}: {err['msg']} (got {err.get('input')!r})")
-        return ScenarioError("invalid scenario:\n  " + "\n  ".join(parts))
+        return ScenarioError(validation_message(exc, "invalid scenario", prefix=section))
     return ScenarioError(f"{section}: {exc}")
 
 

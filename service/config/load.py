@@ -4,14 +4,13 @@ load time with its dotted path (before anything is built or moved)."""
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
 from service.config.build import check_sections
-from service.config.scenario import Scenario, ScenarioError, apply_overrides, format_validation
+from service.config.scenario import Scenario, apply_overrides, format_validation, read_toml
 
 
 def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenario:
@@ -28,10 +27,5 @@ def scenario_from_dict(data: dict[str, Any], source: str = "scenario") -> Scenar
 def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
     """Read, override and validate a scenario file."""
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ScenarioError(f"{p}: no such scenario file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+    data = read_toml(p, "scenario file")
     return scenario_from_dict(apply_overrides(data, overrides or []), str(p))

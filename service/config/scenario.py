@@ -28,6 +28,8 @@ from __future__ import annotations
 
 import math
 import tomllib
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
@@ -241,12 +243,48 @@ class Scenario(_Section):
         return v
 
 
-def format_validation(exc: ValidationError, source: str) -> ScenarioError:
+def validation_message(
+    exc: ValidationError,
+    heading: str,
+    prefix: str = "",
+    drop: Callable[[str], bool] | None = None,
+) -> str:
+    """``heading:`` and one indented line per error, ``a.b.c: msg (got x)``: the field's
+    dotted path (after ``prefix``, the section the validated model is), the reason, the value.
+
+    ``drop`` leaves location parts out (pydantic appends a union member's name to the path,
+    which the user never wrote). An error of the whole document has no path: its reason alone
+    (its input would be the whole document).
+    """
     lines = []
     for err in exc.errors():
-        loc = ".".join(str(p) for p in err["loc"]) or "(top level)"
-        lines.append(f"{loc}: {err['msg']} (got {err.get('input')!r})")
-    return ScenarioError(f"{source}: invalid scenario:\n  " + "\n  ".join(lines))
+        loc = [str(p) for p in err["loc"]]
+        if drop is not None:
+            loc = [p for p in loc if not drop(p)]
+        path = ".".join([prefix, *loc] if prefix else loc)
+        if path:
+            lines.append(f"{path}: {err['msg']} (got {err.get('input')!r})")
+        else:
+            lines.append(str(err["msg"]).removeprefix("Value error, "))
+    return f"{heading}:\n  " + "\n  ".join(lines)
+
+
+def format_validation(exc: ValidationError, source: str) -> ScenarioError:
+    """A scenario's validation error, naming every bad field."""
+    return ScenarioError(validation_message(exc, f"{source}: invalid scenario"))
+
+
+def read_toml(
+    path: Path, what: str = "scenario file", error: type[ValueError] = ScenarioError
+) -> dict[str, Any]:
+    """The TOML document at ``path``; a missing or malformed file raises ``error`` naming the
+    file (``what`` says which kind was asked for)."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
 
 
 def parse_value(text: str) -> Any:

@@ -11,14 +11,19 @@ from __future__ import annotations
 import math
 import os
 import secrets
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from service.config.load import scenario_from_dict
-from service.config.scenario import Scenario, ScenarioError, apply_overrides
+from service.config.scenario import (
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    read_toml,
+    validation_message,
+)
 
 TOKEN_ENV = "CONTIQ_TOKEN"
 MIN_TOKEN_CHARS = 16
@@ -107,11 +112,8 @@ def serve_config_from_dict(
     try:
         settings = ServeSettings.model_validate(serve)
     except ValidationError as exc:
-        lines = [
-            f"serve.{'.'.join(str(p) for p in e['loc'])}: {e['msg']} (got {e.get('input')!r})"
-            for e in exc.errors()
-        ]
-        raise ScenarioError(f"{source}: invalid config:\n  " + "\n  ".join(lines)) from None
+        message = validation_message(exc, f"{source}: invalid config", prefix="serve")
+        raise ScenarioError(message) from None
     return scenario_from_dict(raw, source), settings
 
 
@@ -124,10 +126,5 @@ def load_serve_config(
     if path is not None:
         p = Path(path)
         source = str(p)
-        try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ScenarioError(f"{p}: no such config file") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+        data = read_toml(p, "config file")
     return serve_config_from_dict(apply_overrides(data, overrides or []), source)

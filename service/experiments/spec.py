@@ -31,7 +31,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,7 +40,13 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from service.config.load import scenario_from_dict
-from service.config.scenario import Scenario, ScenarioError, apply_overrides
+from service.config.scenario import (
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    read_toml,
+    validation_message,
+)
 from service.experiments import tomlwrite
 
 SWEEP_VERSION = 1
@@ -384,17 +389,15 @@ def parse_sweep(raw: dict[str, Any], path: Path) -> SweepFile:
     try:
         return SweepFile.model_validate(data)
     except ValidationError as exc:
-        lines = []
-        for err in exc.errors():
-            loc = [str(p) for p in err["loc"]]
-            # Drop the union-member names pydantic appends to a parameter's location.
-            if loc and loc[0] == "parameters" and len(loc) > 2:
-                loc = loc[:2] + [x for x in loc[2:] if not x.endswith("Param")]
-            if loc:
-                lines.append(f"{'.'.join(loc)}: {err['msg']} (got {err.get('input')!r})")
-            else:
-                lines.append(str(err["msg"]).removeprefix("Value error, "))
-        raise SweepError(f"{path}: invalid sweep file:\n  " + "\n  ".join(lines)) from None
+        # A parameter is a union of *Param models; pydantic names the member in the path
+        # ("GridParam", "function-after[_check(), GridParam]").
+        members = [m.__name__ for m in (ValuesParam, GridParam, RangeParam)]
+        message = validation_message(
+            exc,
+            f"{path}: invalid sweep file",
+            drop=lambda part: any(name in part for name in members),
+        )
+        raise SweepError(message) from None
 
 
 def load_sweep(
@@ -403,20 +406,13 @@ def load_sweep(
     """Read a sweep file and its base scenario, expand and validate every point (``search``:
     for ``contiq tune``, which draws its own points from the space)."""
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SweepError(f"{p}: no such sweep file") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SweepError(f"{p}: not valid TOML: {exc}") from None
+    raw = read_toml(p, "sweep file", SweepError)
     spec = parse_sweep(raw, p)
     base_path = (p.parent / spec.base).resolve()
     try:
-        base_raw = tomllib.loads(base_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SweepError(f"{p}: base: no such scenario file {base_path}") from None
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SweepError(f"{p}: base {base_path}: not valid TOML: {exc}") from None
+        base_raw = read_toml(base_path, "scenario file", SweepError)
+    except SweepError as exc:
+        raise SweepError(f"{p}: base: {exc}") from None
     try:
         base_data = apply_overrides(base_raw, spec.set)
     except ScenarioError as exc:

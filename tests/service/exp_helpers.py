@@ -17,7 +17,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from service.config.load import scenario_from_dict
-from service.config.scenario import Scenario, ScenarioError
+from service.config.scenario import Scenario, format_validation
 
 CRASH_GAIN = 13.0
 KILL_GAIN = 666.0
@@ -39,8 +39,7 @@ def validate(data: dict[str, Any], source: str) -> Scenario:
     try:
         return Scenario.model_validate(data)
     except ValidationError as exc:
-        fields = ", ".join(".".join(str(x) for x in e["loc"]) for e in exc.errors())
-        raise ScenarioError(f"{source}: invalid scenario: {fields}: {exc}") from None
+        raise format_validation(exc, source) from None
 
 
 def fake_run(sc: Scenario) -> dict[str, Any]:
