@@ -20,6 +20,7 @@ counter) and ``tracker_frame`` (the tracker's frame number, on measured samples 
 from __future__ import annotations
 
 import math
+import sys
 import threading
 import time
 import uuid
@@ -188,6 +189,49 @@ def default_blueprint() -> Any:
     )
 
 
+#: The address a spawned viewer's gRPC server binds: this machine only. The viewer's own
+#: default is 0.0.0.0, which would show the run's telemetry to (and take data from) the network.
+VIEWER_BIND = "127.0.0.1"
+
+
+def viewer_executable() -> str | None:
+    """The Rerun viewer installed with rerun-sdk, found without PATH (None: let rerun search).
+
+    rerun's spawn looks for ``rerun`` on PATH, which holds the virtual environment's bin folder
+    only while it is activated: ``.venv/bin/contiq run --spawn`` failed with "Failed to find
+    Rerun Viewer executable in PATH". The wheel puts the binary in ``rerun_cli``; the
+    ``rerun`` next to the interpreter is a Python wrapper around the same binary (one process
+    more), the fallback if that layout changes.
+    """
+    suffix = ".exe" if sys.platform == "win32" else ""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / f"rerun{suffix}"
+        if exe.is_file():
+            return str(exe)
+    except ImportError:
+        pass
+    beside = Path(sys.executable).parent / f"rerun{suffix}"
+    return str(beside) if beside.is_file() else None
+
+
+def spawn_viewer(port: int) -> None:
+    """Start a Rerun viewer listening on ``VIEWER_BIND``:``port`` and wait until it accepts
+    connections (nothing is started if something listens there already)."""
+    # rerun.spawn() (0.41) passes neither a bind address nor extra arguments to the viewer;
+    # the binding it wraps takes both.
+    import rerun_bindings
+
+    rerun_bindings.spawn(
+        port=port,
+        executable_path=viewer_executable(),
+        extra_args=["--bind", VIEWER_BIND],
+        # What rerun.spawn() sets too: the viewer is an app here (no analytics opt-in prompt).
+        extra_env=[("RERUN_APP_ONLY", "true")],
+    )
+
+
 class RerunTelemetry:
     """A per-run Rerun recording fed from the servo loop without ever blocking it.
 
@@ -266,8 +310,8 @@ class RerunTelemetry:
             Path(p.rrd_path).parent.mkdir(parents=True, exist_ok=True)
             sinks.append(rr_mod.FileSink(p.rrd_path))
         if p.spawn:
-            self.rec.spawn(port=p.spawn_port, connect=False)
-            sinks.append(rr_mod.GrpcSink(f"rerun+http://127.0.0.1:{p.spawn_port}/proxy"))
+            spawn_viewer(p.spawn_port)
+            sinks.append(rr_mod.GrpcSink(f"rerun+http://{VIEWER_BIND}:{p.spawn_port}/proxy"))
         if p.serve:
             server = rr_mod.GrpcServerSink(bind_ip=p.serve_host, port=p.serve_port)
             self.serve_uri = server.uri

@@ -13,6 +13,9 @@ import numpy as np
 
 from service.api.client import Client
 
+#: The spawned viewer's port (Rerun's default).
+VIEWER_PORT = 9876
+
 #: Colours (RGB) of the drawn points.
 COLOURS = {
     "target": (255, 200, 0),
@@ -49,9 +52,15 @@ def watch(
 ) -> int:
     import rerun as rr
 
-    rr.init("contiq_serve", spawn=rrd is None)
+    from service.telemetry import VIEWER_BIND, spawn_viewer
+
+    rr.init("contiq_serve")
     if rrd is not None:
         rr.save(rrd)
+    else:
+        # Not rr.init(spawn=True): that viewer is looked for on PATH and listens on 0.0.0.0.
+        spawn_viewer(VIEWER_PORT)
+        rr.connect_grpc(f"rerun+http://{VIEWER_BIND}:{VIEWER_PORT}/proxy")
     t_end = None if seconds is None else time.monotonic() + seconds
     with Client(url) as client:
         try:
