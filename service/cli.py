@@ -277,7 +277,12 @@ def _cmd_report(args: argparse.Namespace) -> int:
 def _add_executor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, default=1, help="local worker processes")
     p.add_argument("--out", default=None, help="results folder")
-    p.add_argument("--executor", choices=["local", "dask"], default="local")
+    p.add_argument(
+        "--executor",
+        choices=["local", "dask"],
+        default="local",
+        help="local processes (default) or a Dask cluster (--scheduler)",
+    )
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="Dask scheduler")
 
 
@@ -323,14 +328,21 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from service import __version__
+
     parser = argparse.ArgumentParser(prog="contiq", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser.add_argument(
+        "--version", action="version", version=f"contiq {__version__}", help="print the version"
+    )
+    sub = parser.add_subparsers(
+        dest="command", required=True, metavar="COMMAND", help="what to do (COMMAND --help)"
+    )
     p = sub.add_parser("vertices", help="the paper's cube vertices and a configuration for each")
-    p.add_argument("--edge-mm", type=float, default=80.0)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--edge-mm", type=float, default=80.0, help="cube edge (mm, default 80)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_vertices)
     p = sub.add_parser("run", help="run one scenario (TOML) on the simulator")
-    p.add_argument("scenario")
+    p.add_argument("scenario", help="scenario TOML file (scenarios/*.toml)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a field")
     _add_telemetry_args(p, multi=False)
@@ -340,34 +352,44 @@ def build_parser() -> argparse.ArgumentParser:
         ("demo", "the main job on the built-in simulator (contiq paper --out out/paper)"),
     ):
         p = sub.add_parser(name, help=helptext)
-        p.add_argument("--json", action="store_true")
-        p.add_argument("--out", default="out/paper" if name == "demo" else None)
-        p.add_argument("--workers", type=int, default=2)
-        p.add_argument("--set", action="append", metavar="PATH=VALUE")
+        p.add_argument("--json", action="store_true", help="print the runs as one JSON object")
+        p.add_argument(
+            "--out",
+            default="out/paper" if name == "demo" else None,
+            metavar="DIR",
+            help="write the report (markdown, plots) here"
+            + (" (default out/paper)" if name == "demo" else ""),
+        )
+        p.add_argument("--workers", type=int, default=2, help="cases run at once (default 2)")
+        p.add_argument(
+            "--set", action="append", metavar="PATH=VALUE", help="override a field of every case"
+        )
         _add_telemetry_args(p, multi=True)
         p.set_defaults(func=_cmd_paper)
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["qp"])
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--cycles", type=int, default=5000)
+    p.add_argument("what", choices=["qp"], help="qp: the per-cycle QP's solve time")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--cycles", type=int, default=5000, help="cycles to time (default 5000)")
     p.set_defaults(func=_cmd_bench)
     p = sub.add_parser("sweep", help="run every point of a sweep file (resumable)")
-    p.add_argument("sweep")
+    p.add_argument("sweep", help="sweep TOML file (scenarios/sweeps/*.toml)")
     _add_executor_args(p)
     p.add_argument("--resume", action="store_true", help="skip the points already in --out")
     p.add_argument("--retry-failed", action="store_true", help="with --resume: rerun failures")
     p.add_argument("--dry-run", action="store_true", help="validate and list the points")
-    p.add_argument("--no-report", action="store_true")
+    p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
     p.set_defaults(func=_cmd_sweep)
     p = sub.add_parser("tune", help="Optuna multi-objective search over a sweep file's space")
-    p.add_argument("sweep")
+    p.add_argument("sweep", help="sweep TOML file whose parameters span the search space")
     p.add_argument("--trials", type=int, required=True, help="finished trials to reach")
     _add_executor_args(p)
-    p.add_argument("--sampler", choices=["tpe", "nsga2", "random"], default="tpe")
+    p.add_argument(
+        "--sampler", choices=["tpe", "nsga2", "random"], default="tpe", help="Optuna's sampler"
+    )
     p.add_argument("--seed", type=int, default=None, help="the sampler's seed")
     p.set_defaults(func=_cmd_tune)
     p = sub.add_parser("report", help="markdown report, plots and best.toml of a results folder")
-    p.add_argument("dir")
+    p.add_argument("dir", help="a results folder of contiq sweep or contiq tune")
     p.set_defaults(func=_cmd_report)
     p = sub.add_parser("serve", help="the long-running control service (HTTP + WebSocket API)")
     p.add_argument("config", nargs="?", help="scenario TOML with an optional [serve] table")
@@ -386,8 +408,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a field")
     p.set_defaults(func=_cmd_emulate)
     p = sub.add_parser("watch", help="show a running service's telemetry in a Rerun viewer")
-    p.add_argument("--url", default="http://127.0.0.1:8765")
-    p.add_argument("--rate-hz", type=float, default=30.0)
+    p.add_argument(
+        "--url", default="http://127.0.0.1:8765", help="the service (default http://127.0.0.1:8765)"
+    )
+    p.add_argument(
+        "--rate-hz", type=float, default=30.0, help="frames per second to draw (default 30)"
+    )
     p.add_argument("--rrd", help="write a recording file instead of spawning a viewer")
     p.add_argument("--seconds", type=float, help="stop after this long (default: until ^C)")
     p.set_defaults(func=_cmd_watch)

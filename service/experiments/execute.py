@@ -14,7 +14,6 @@ retries work lost with a worker and reports a task that keeps killing workers).
 from __future__ import annotations
 
 import functools
-import importlib.metadata
 import json
 import multiprocessing
 import os
@@ -51,11 +50,9 @@ def default_run(sc: Scenario) -> dict[str, Any]:
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
     """``git describe`` of the source tree this process imported, else the package version."""
+    from service import __version__ as version
+
     root = Path(__file__).resolve().parents[2]
-    try:
-        version = importlib.metadata.version("contiq")
-    except importlib.metadata.PackageNotFoundError:
-        version = "unknown"
     if (root / ".git").exists():
         try:
             out = subprocess.run(
