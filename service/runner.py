@@ -17,6 +17,7 @@ from service.config.scenario import FaultEvent, Scenario
 from service.control.controllers import QPController
 from service.control.loop import CycleRecord, ServoLoop, TelemetrySink
 from service.control.state import OperatingState
+from service.provenance import provenance, utc_now
 from service.telemetry import RerunTelemetry, open_telemetry, params_from_scenario
 
 Array = NDArray[np.float64]
@@ -93,7 +94,19 @@ def run_scenario(
     ``telemetry``: a sink for the cycle records; when None and the scenario's
     ``[telemetry]`` section asks for a sink, a Rerun recording is opened for this run and
     closed (drained, flushed) at its end, also when the run fails. The summary then has a
-    ``telemetry`` key (records submitted, logged, dropped)."""
+    ``telemetry`` key (records submitted, logged, dropped). Its ``provenance`` names the
+    seed, the code version, the validated scenario's hash and the start time."""
+    started_utc = utc_now()
+    res = _run_with_telemetry(sc, telemetry, progress)
+    res.summary["provenance"] = provenance(sc, started_utc)
+    return res
+
+
+def _run_with_telemetry(
+    sc: Scenario,
+    telemetry: TelemetrySink | None,
+    progress: Callable[[float], None] | None,
+) -> RunResult:
     if telemetry is None:
         own = open_telemetry(params_from_scenario(sc), build.manipulator_params(sc))
         if own is not None:

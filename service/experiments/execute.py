@@ -13,13 +13,11 @@ retries work lost with a worker and reports a task that keeps killing workers).
 
 from __future__ import annotations
 
-import functools
 import json
 import multiprocessing
 import os
 import signal
 import socket
-import subprocess
 import sys
 import threading
 import time
@@ -33,9 +31,11 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any, Protocol
 
+from service import __version__
 from service.config.scenario import Scenario
 from service.experiments.spec import Point, Sweep, SweepError, Validator, default_validator
 from service.experiments.store import PointRecord, ResultStore
+from service.provenance import git_describe, provenance, utc_now, version_info
 
 RunFn = Callable[[Scenario], dict[str, Any]]
 
@@ -47,25 +47,10 @@ def default_run(sc: Scenario) -> dict[str, Any]:
     return run_scenario(sc).summary
 
 
-@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """``git describe`` of the source tree this process imported, else the package version."""
-    from service import __version__ as version
-
-    root = Path(__file__).resolve().parents[2]
-    if (root / ".git").exists():
-        try:
-            out = subprocess.run(
-                ["git", "-C", str(root), "describe", "--always", "--dirty", "--tags"],
-                capture_output=True,
-                text=True,
-                timeout=10,
-                check=True,
-            )
-            return f"{version}+{out.stdout.strip()}"
-        except (OSError, subprocess.SubprocessError):
-            pass
-    return version
+    """The package version, ``+`` the ``git describe`` of the checkout when there is one."""
+    git = git_describe()
+    return f"{__version__}+{git}" if git else __version__
 
 
 def flatten_metrics(summary: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -103,8 +88,31 @@ def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
-def failed_record(task: Task, error: str, wall_s: float = 0.0) -> PointRecord:
+def point_provenance(task: Task, sc: Scenario | None, started_utc: str) -> dict[str, Any]:
+    """The row's provenance (service.provenance); ``sc`` None: the point did not validate
+    here (no scenario hash), or validation is retried for a worker that died."""
+    if sc is None:
+        try:
+            sc = task.validate(task.point.data, f"point {task.point.index}")
+        except Exception:
+            return {
+                "seed": task.point.seed,
+                "version": version_info(),
+                "scenario_sha256": None,
+                "started_utc": started_utc,
+            }
+    return provenance(sc, started_utc)
+
+
+def failed_record(
+    task: Task,
+    error: str,
+    wall_s: float = 0.0,
+    sc: Scenario | None = None,
+    started_utc: str | None = None,
+) -> PointRecord:
     p = task.point
+    started = started_utc if started_utc is not None else utc_now()
     return PointRecord(
         p.id,
         p.index,
@@ -118,21 +126,27 @@ def failed_record(task: Task, error: str, wall_s: float = 0.0) -> PointRecord:
         wall_s,
         _now(),
         p.data,
+        point_provenance(task, sc, started),
     )
 
 
 def evaluate(task: Task) -> PointRecord:
     """Validate and run one point; an exception becomes a failed record naming it."""
     p = task.point
+    started_utc = utc_now()
     t0 = time.perf_counter()
+    sc: Scenario | None = None
     try:
         sc = task.validate(p.data, f"point {p.index}")
-        summary = task.run(sc)
+        # The run's own provenance (contiq run's summary has one) is the row's column, not
+        # a metric; the row's is made here, the same way, for any run function.
+        summary = {k: v for k, v in task.run(sc).items() if k != "provenance"}
         metrics = flatten_metrics(summary)
     except Exception as exc:
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" (at {tb[-1].filename}:{tb[-1].lineno})" if tb else ""
-        return failed_record(task, f"{type(exc).__name__}: {exc}{where}", time.perf_counter() - t0)
+        error = f"{type(exc).__name__}: {exc}{where}"
+        return failed_record(task, error, time.perf_counter() - t0, sc, started_utc)
     return PointRecord(
         p.id,
         p.index,
@@ -146,6 +160,7 @@ def evaluate(task: Task) -> PointRecord:
         time.perf_counter() - t0,
         _now(),
         p.data,
+        point_provenance(task, sc, started_utc),
     )
 
 

@@ -9,7 +9,9 @@ Table ``points``: ``id``, ``idx`` (position in the sweep), ``source`` ("sweep" o
 "trial N"), ``status`` ("ok" | "failed"), ``params`` (JSON: the varied values), ``seed``,
 ``metrics`` (JSON: the run's summary flattened to dotted names), ``error``, ``code_version``,
 ``wall_s`` (s, the run alone), ``finished_at`` (UTC ISO time), ``scenario`` (JSON: the resolved
-scenario data). Table ``meta``: key → JSON value (the sweep's name, parameters, objectives...).
+scenario data), ``provenance`` (JSON: seed, version {package, git}, scenario_sha256 of the
+validated scenario, started_utc; null in rows written before it existed). Table ``meta``:
+key → JSON value (the sweep's name, parameters, objectives...).
 """
 
 from __future__ import annotations
@@ -37,9 +39,17 @@ CREATE TABLE IF NOT EXISTS points (
     code_version TEXT NOT NULL,
     wall_s REAL NOT NULL,
     finished_at TEXT NOT NULL,
-    scenario TEXT NOT NULL
+    scenario TEXT NOT NULL,
+    provenance TEXT
 );
 """
+
+#: Columns added after the first release: (name, SQL type), added to an older file on open.
+_ADDED_COLUMNS = (("provenance", "TEXT"),)
+_COLUMNS = (
+    "id, idx, source, status, params, seed, metrics, error, code_version, wall_s, "
+    "finished_at, scenario, provenance"
+)
 
 
 @dataclass(frozen=True)
@@ -58,6 +68,7 @@ class PointRecord:
     wall_s: float
     finished_at: str
     scenario: dict[str, Any]
+    provenance: dict[str, Any] | None = None
 
     @property
     def ok(self) -> bool:
@@ -96,6 +107,12 @@ class ResultStore:
         # lose the last ones), at a fraction of FULL's fsync cost.
         self._db.execute("PRAGMA synchronous=NORMAL")
         self._db.executescript(_SCHEMA)
+        # A results folder from an older contiq: give it the new columns (a resumed sweep
+        # writes them; its old rows keep NULL).
+        have = {row[1] for row in self._db.execute("PRAGMA table_info(points)")}
+        for name, sql_type in _ADDED_COLUMNS:
+            if name not in have:
+                self._db.execute(f"ALTER TABLE points ADD COLUMN {name} {sql_type}")
         self._db.commit()
 
     def __enter__(self) -> ResultStore:
@@ -123,14 +140,14 @@ class ResultStore:
         """Insert or replace one point (a retried failure replaces its failed row)."""
         with self._db:
             self._db.execute(
-                "INSERT INTO points (id, idx, source, status, params, seed, metrics, error, "
-                "code_version, wall_s, finished_at, scenario) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) "
+                f"INSERT INTO points ({_COLUMNS}) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?) "
                 "ON CONFLICT(id) DO UPDATE SET idx = excluded.idx, source = excluded.source, "
                 "status = excluded.status, params = excluded.params, seed = excluded.seed, "
                 "metrics = excluded.metrics, error = excluded.error, "
                 "code_version = excluded.code_version, wall_s = excluded.wall_s, "
-                "finished_at = excluded.finished_at, scenario = excluded.scenario",
+                "finished_at = excluded.finished_at, scenario = excluded.scenario, "
+                "provenance = excluded.provenance",
                 (
                     rec.id,
                     rec.index,
@@ -144,6 +161,7 @@ class ResultStore:
                     float(rec.wall_s),
                     rec.finished_at,
                     _dumps(rec.scenario),
+                    None if rec.provenance is None else _dumps(rec.provenance),
                 ),
             )
 
@@ -153,8 +171,7 @@ class ResultStore:
 
     def get(self, point_id: str) -> PointRecord | None:
         row = self._db.execute(
-            "SELECT id, idx, source, status, params, seed, metrics, error, code_version, "
-            "wall_s, finished_at, scenario FROM points WHERE id = ?",
+            f"SELECT {_COLUMNS} FROM points WHERE id = ?",
             (point_id,),
         ).fetchone()
         return _record(row) if row is not None else None
@@ -163,10 +180,7 @@ class ResultStore:
         return list(self._iter())
 
     def _iter(self) -> Iterator[PointRecord]:
-        cur = self._db.execute(
-            "SELECT id, idx, source, status, params, seed, metrics, error, code_version, "
-            "wall_s, finished_at, scenario FROM points ORDER BY idx, id"
-        )
+        cur = self._db.execute(f"SELECT {_COLUMNS} FROM points ORDER BY idx, id")
         for row in cur:
             yield _record(row)
 
@@ -189,4 +203,5 @@ def _record(row: tuple[Any, ...]) -> PointRecord:
         wall_s=float(row[9]),
         finished_at=row[10],
         scenario=json.loads(row[11]),
+        provenance=None if row[12] is None else json.loads(row[12]),
     )

@@ -123,6 +123,13 @@ def test_a_crashing_point_is_recorded_and_the_sweep_goes_on(
     assert all(not r.ok and "boom: unlucky gain" in (r.error or "") for r in by_gain[CRASH_GAIN])
     assert all(not r.ok and "worker process died" in (r.error or "") for r in by_gain[KILL_GAIN])
     assert all(r.ok for g in (4.0, 10.0) for r in by_gain[g])
+    # A point whose worker died still has its provenance (made in the driving process).
+    assert all(
+        r.provenance is not None
+        and r.provenance["seed"] == r.seed
+        and len(r.provenance["scenario_sha256"]) == 64
+        for r in recs
+    )
     # Failed points are done: a resume skips them unless asked to retry.
     again = run_sweep(
         sweep, tmp_path / "o", executor=pool, resume=True, run=fake_run, validate=validate
