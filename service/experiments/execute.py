@@ -311,15 +311,12 @@ class LocalExecutor:
                     self._discard_pool()
                     for task in suspects:
                         yield self._run_alone(task)
-        except GeneratorExit:
-            # The consumer stopped reading: drop what has not started, keep the pool.
-            for fut in inflight:
-                fut.cancel()
-            raise
         except BaseException:
-            # Interrupted (a signal), ^C, or a failure in the consumer: nothing will collect
+            # Interrupted (a signal) or ^C here, or the consumer gone (GeneratorExit: it
+            # raised, e.g. the signal landed while it stored a record): nothing will collect
             # the points in flight, so end them now rather than wait for them.
-            self._discard_pool(now=True)
+            if inflight:
+                self._discard_pool(now=True)
             raise
 
     @staticmethod

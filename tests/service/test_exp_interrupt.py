@@ -7,6 +7,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 from exp_helpers import have_sim
@@ -104,3 +105,51 @@ def test_a_signal_stops_the_sweep_and_leaves_no_process(
             proc.wait()
         for pid in group_members(pgid):
             os.kill(pid, signal.SIGKILL)
+
+
+class _StopOnFirstRecord:
+    """A progress stream that raises ^C on its first line: an interruption that lands in the
+    driver while it handles a record, not while it waits on the pool."""
+
+    def __init__(self) -> None:
+        self.pids: list[int] = []
+        self.executor: Any = None
+
+    def write(self, text: str) -> None:
+        pool = self.executor._pool
+        self.pids = [p.pid for p in pool._processes.values()]
+        raise KeyboardInterrupt
+
+    def flush(self) -> None: ...
+
+
+def test_an_interruption_in_the_driver_ends_the_points_in_flight(tmp_path: Path) -> None:
+    from exp_helpers import fake_run, validate, write_files
+
+    from service.experiments import LocalExecutor, load_sweep, run_sweep
+
+    body = (
+        'version = 1\nname = "slow"\nbase = "base.toml"\n'
+        '[parameters]\n"settle_s" = [0.0, 60.0, 60.0]\n'  # fake_run sleeps settle_s
+    )
+    sweep = load_sweep(write_files(tmp_path, body), validate=validate)
+    stream = _StopOnFirstRecord()
+    with LocalExecutor(2) as ex:
+        stream.executor = ex
+        t0 = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            run_sweep(
+                sweep,
+                tmp_path / "o",
+                executor=ex,
+                run=fake_run,
+                validate=validate,
+                progress=stream,  # type: ignore[arg-type]
+            )
+        ex.close()
+        elapsed_s = time.monotonic() - t0
+    assert len(stream.pids) == 2
+    assert elapsed_s < 30.0  # the 60 s point in flight was not waited for
+    for pid in stream.pids:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
