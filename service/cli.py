@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import math
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -13,6 +14,7 @@ import numpy as np
 
 import kinematics
 from drivers.interfaces import LinkError
+from service.control.calibration import CalibrationError
 
 
 def _cmd_vertices(args: argparse.Namespace) -> int:
@@ -74,6 +76,14 @@ def _print_summary(s: dict[str, Any]) -> None:
         f" overruns {s['overruns']}"
     )
     print(f"  state {s['state']}, faults {s['faults'] or 'none'}")
+    h = s["holds"]
+    print(
+        f"  held {100 * h['share']:.1f} % of the motion {h['causes'] or ''}, "
+        f"limited {100 * s['limited_share']:.1f} %, "
+        f"tracker latency max {s['tracker_latency_max_ms']:.0f} ms"
+    )
+    for w in s["warnings"]:
+        print(f"  warning at {w['t_s']:.2f} s: {w['message']}")
     print(
         f"  simulated {s['duration_s']:.1f} s in {s['wall_s']:.1f} s wall "
         f"({s['sim_speed']:.1f}x real time)"
@@ -121,6 +131,50 @@ def _add_telemetry_args(p: argparse.ArgumentParser, multi: bool) -> None:
     )
 
 
+#: The exit codes of ``contiq`` (README.md lists them).
+EXIT_DONE = 0
+EXIT_INVALID_INPUT = 2
+EXIT_DEVICE = 3
+EXIT_FAULT = 4
+#: A run stopped by SIGINT / SIGTERM (it braked to rest, held, and printed its summary).
+EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
+
+#: FAULT reasons that are the devices' failing, not the controller's (service.control.loop).
+_DEVICE_FAULTS = ("actuator link:", "tracker:")
+
+
+def finite_or_none(value: Any) -> Any:
+    """``value`` with every non-finite float (NaN, ±inf) replaced by None, recursively: JSON
+    has no NaN, and a statistic of no samples is "none", not a number."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite_or_none(v) for v in value]
+    if isinstance(value, np.generic):
+        return finite_or_none(value.item())
+    return value
+
+
+def strict_json(value: Any, indent: int | None = 2) -> str:
+    """Strict JSON (RFC 8259: no NaN or Infinity tokens)."""
+    return json.dumps(finite_or_none(value), indent=indent, allow_nan=False)
+
+
+def run_exit_code(summary: dict[str, Any]) -> int:
+    """0 for a run that did not fault; 3 when it faulted because a device or its link
+    failed; 4 for any other FAULT (the controller's monitors stopped it)."""
+    if summary.get("interrupted") in EXIT_SIGNAL and summary.get("state") != "FAULT":
+        return EXIT_SIGNAL[summary["interrupted"]]
+    if summary.get("state") != "FAULT":
+        return EXIT_DONE
+    reasons = [f["reason"] for f in summary.get("faults", []) if f.get("state") == "FAULT"]
+    if reasons and reasons[-1].startswith(_DEVICE_FAULTS):
+        return EXIT_DEVICE
+    return EXIT_FAULT
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from service.config.load import load_scenario
     from service.runner import run_scenario
@@ -128,12 +182,22 @@ def _cmd_run(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario, (args.set or []) + _telemetry_overrides(args))
     res = run_scenario(sc)
     if args.json:
-        print(json.dumps(res.summary, indent=2))
+        print(strict_json(res.summary))
     else:
         _print_summary(res.summary)
         if "telemetry" in res.summary:
             _print_telemetry(res.summary["telemetry"])
-    return 0
+    code = run_exit_code(res.summary)
+    if code in EXIT_SIGNAL.values():
+        print(
+            f"contiq: run interrupted by {res.summary['interrupted']}: braked to rest and "
+            f"held (exit {code})",
+            file=sys.stderr,
+        )
+    elif code != EXIT_DONE:
+        last = res.summary["faults"][-1]["reason"] if res.summary["faults"] else "FAULT"
+        print(f"contiq: run ended in FAULT: {last} (exit {code})", file=sys.stderr)
+    return code
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
@@ -156,7 +220,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"report: {path}")
     if args.json:
-        print(json.dumps({"runs": runs}, indent=2))
+        print(strict_json({"runs": runs}))
     else:
         print(table_markdown(runs))
     return 0
@@ -168,7 +232,7 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     if args.what != "qp":
         raise ValueError(f"unknown benchmark {args.what!r} (available: qp)")
     result = run_qp_bench(cycles=args.cycles)
-    print(json.dumps(result, indent=2) if args.json else format_qp_bench(result))
+    print(strict_json(result) if args.json else format_qp_bench(result))
     return 0
 
 
@@ -303,6 +367,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return serve(sc, settings, telemetry=sink, port_file=args.port_file)
 
 
+def _cmd_board(args: argparse.Namespace) -> int:
+    """Clearing a latched board fault is an explicit command, never a side effect of a run."""
+    from service.config.build import clear_board_fault
+
+    print(f"contiq board: {clear_board_fault(args.address)}", flush=True)
+    return 0
+
+
 def _cmd_watch(args: argparse.Namespace) -> int:
     from service.api.watch import watch
 
@@ -367,9 +439,11 @@ def build_parser() -> argparse.ArgumentParser:
         _add_telemetry_args(p, multi=True)
         p.set_defaults(func=_cmd_paper)
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["qp"], help="qp: the per-cycle QP's solve time")
+    p.add_argument("what", choices=["qp"], help="qp: the per-cycle control step, every method")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--cycles", type=int, default=5000, help="cycles to time (default 5000)")
+    p.add_argument(
+        "--cycles", type=int, default=2000, help="states per case (0, 1, 3, 6 active rows)"
+    )
     p.set_defaults(func=_cmd_bench)
     p = sub.add_parser("sweep", help="run every point of a sweep file (resumable)")
     p.add_argument("sweep", help="sweep TOML file (scenarios/sweeps/*.toml)")
@@ -407,6 +481,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration-s", type=float, help="stop after this long (default: until ^C)")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a field")
     p.set_defaults(func=_cmd_emulate)
+    p = sub.add_parser("board", help="the motor board: clear a latched fault")
+    p.add_argument("action", choices=["clear-fault"], help="clear-fault: RESET a latched fault")
+    p.add_argument("address", help="the board, udp://HOST:PORT")
+    p.set_defaults(func=_cmd_board)
     p = sub.add_parser("watch", help="show a running service's telemetry in a Rerun viewer")
     p.add_argument(
         "--url", default="http://127.0.0.1:8765", help="the service (default http://127.0.0.1:8765)"
@@ -425,12 +503,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args))
-    except (ValueError, OSError) as exc:
+    except (LinkError, CalibrationError) as exc:  # a device that does not answer or see
+        print(f"contiq: device error: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
+    except _INPUT_OS_ERRORS as exc:  # a file named in the scenario or on the command line
         print(f"contiq: error: {exc}", file=sys.stderr)
-        return 2
-    except LinkError as exc:  # a device that does not answer, or a link that failed
+        return EXIT_INVALID_INPUT
+    except OSError as exc:  # sockets, devices: the hardware path
+        print(f"contiq: device error: {exc}", file=sys.stderr)
+        return EXIT_DEVICE
+    except ValueError as exc:
         print(f"contiq: error: {exc}", file=sys.stderr)
-        return 3
+        return EXIT_INVALID_INPUT
+
+
+_INPUT_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
 
 
 if __name__ == "__main__":

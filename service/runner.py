@@ -4,14 +4,19 @@ from the one builder (service.config.build), as it does for ``contiq serve``."""
 
 from __future__ import annotations
 
+import contextlib
+import signal
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.interfaces import LinkError
+from service.api.motion import StopReference
 from service.config import build
 from service.config.scenario import FaultEvent, Scenario
 from service.control.controllers import QPController
@@ -21,6 +26,36 @@ from service.provenance import provenance, utc_now
 from service.telemetry import RerunTelemetry, open_telemetry, params_from_scenario
 
 Array = NDArray[np.float64]
+
+#: After a signal's brake reaches rest, the loop holds this long before the run ends (s).
+BRAKE_SETTLE_S = 0.1
+
+
+class _Interrupt:
+    """SIGTERM and SIGINT during a run: noted (the loop brakes to rest, holds and ends with
+    its summary), installed only in the main thread and restored afterwards."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[None]:
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        old = {s: signal.getsignal(s) for s in (signal.SIGTERM, signal.SIGINT)}
+
+        def note(signum: int, frame: object) -> None:
+            self.signum = signum
+
+        for s in old:
+            signal.signal(s, note)
+        try:
+            yield
+        finally:
+            for s, h in old.items():
+                signal.signal(s, h)
+
 
 #: How long the loop watches the tracker before enabling (s): in lock-step simulation, and
 #: on the wall clock (the devices' first frames and the link's handshake settle).
@@ -66,13 +101,16 @@ class RunResult:
 
 def _apply_fault(robot: Any, loop: ServoLoop, ev: FaultEvent, t: float) -> None:
     if ev.kind == "load":
-        robot.set_tip_load_g(float(ev.value or 0.0))
+        assert ev.value is not None  # the schema requires it
+        robot.set_tip_load_g(float(ev.value))
     elif ev.kind == "latency":
-        robot.set_tracker_latency_s(float(ev.value or 0.0) * 1e-3)
+        assert ev.value is not None
+        robot.set_tracker_latency_s(float(ev.value) * 1e-3)
     elif ev.kind == "tracker_dropout":
         robot.set_tracker_occluded(True)
     elif ev.kind == "tracker_outliers":
-        robot.set_tracker_outlier_rate(float(ev.value or 0.0))
+        assert ev.value is not None
+        robot.set_tracker_outlier_rate(float(ev.value))
     elif ev.kind == "link_loss":
         robot.link.close()
 
@@ -184,6 +222,8 @@ def _run_on(
     active: list[tuple[float, FaultEvent]] = []
     last_frame = -1
 
+    braking = False  # after SIGTERM / SIGINT: the brake is not part of the statistics
+
     def on_record(rec: CycleRecord) -> None:
         nonlocal last_frame
         if robot is not None:
@@ -197,14 +237,26 @@ def _run_on(
             if rerun_sink is not None:
                 rerun_sink.submit_truth(rec, truth.tip_mm, lambda: truth.backbone_mm)
             trace.p_cmd_mm.append(rec.p_model_mm)
-            trace.in_window.append(bool(in_window) and t_ref <= ref.duration_s)
+            # The statistics are over the motion proper: a paused or faulted stretch is
+            # not tracking (the reference runs on while the robot stands).
+            trace.in_window.append(
+                bool(in_window)
+                and t_ref <= ref.duration_s
+                and rec.state is OperatingState.ENABLED
+                and not braking
+            )
             trace.segment_label.append(label.label if label is not None else "")
         sample = loop.last_meas
         if sample is not None and sample.frame != last_frame and sample.position_mm is not None:
             last_frame = sample.frame
             t_then = sample.timestamp_s - loop.reference_t0_s
             lab = segment_at(t_then) if segment_at is not None else None
-            if (lab is None or lab.kind != "approach") and 0.0 <= t_then <= ref.duration_s:
+            if (
+                (lab is None or lab.kind != "approach")
+                and 0.0 <= t_then <= ref.duration_s
+                and rec.state is OperatingState.ENABLED
+                and not braking
+            ):
                 p_d_then, _, _ = ref.sample(t_then)
                 trace.meas_t_s.append(sample.timestamp_s)
                 trace.meas_mm.append(np.asarray(sample.position_mm, dtype=float))
@@ -219,30 +271,77 @@ def _run_on(
     clock = plant.clock
     t_next = clock.now_s()
     next_progress = 0.0
-    while t_next < t_end - 1e-12 and loop.state.state is not OperatingState.FAULT:
-        now = clock.now_s()
-        if robot is not None:
-            while pending and pending[0].t_s <= now:
-                ev = pending.pop(0)
-                _apply_fault(robot, loop, ev, now)
-                if ev.duration_s is not None:
-                    active.append((now + ev.duration_s, ev))
-            for item in [a for a in active if a[0] <= now]:
-                _end_fault(robot, item[1])
-                active.remove(item)
-        loop.run_cycle()
-        if loop.state.state is OperatingState.FAULT:
-            break
-        if progress is not None and now >= next_progress:
-            progress(min(1.0, now / t_end))
-            next_progress = now + 1.0
-        t_next += period
-        if plant.realtime and t_next < clock.now_s() - period:
-            t_next = clock.now_s()  # after a long stall, do not burst to catch up
-        clock.sleep_until(t_next)
+    interrupted = _Interrupt()
+    with interrupted.installed():
+        while t_next < t_end - 1e-12 and loop.state.state is not OperatingState.FAULT:
+            now = clock.now_s()
+            if interrupted.signum is not None and not braking:
+                # SIGTERM / SIGINT: brake to rest along the path from this cycle on, then
+                # hold and end with the summary (never just stop commanding mid-motion).
+                braking = True
+                p_b, v_b, a_b = loop.reference.sample(now - loop.reference_t0_s)
+                stop = StopReference(
+                    p_b, v_b, a_b, sc.trajectory.a_max_mm_s2, sc.trajectory.j_max_mm_s3
+                )
+                loop.set_reference(stop)
+                t_end = now + stop.duration_s + BRAKE_SETTLE_S
+            if braking:
+                loop.run_cycle()
+                t_next += period
+                clock.sleep_until(t_next)
+                continue
+            if robot is not None:
+                # [[faults]] t_s counts from the trajectory's start (the loop enabled), not from
+                # the clock's zero: a motion calibration before it takes ~17 s.
+                t_traj = now - loop.reference_t0_s
+                while pending and pending[0].t_s <= t_traj:
+                    ev = pending.pop(0)
+                    _apply_fault(robot, loop, ev, now)
+                    if ev.duration_s is not None:
+                        active.append((now + ev.duration_s, ev))
+                for item in [a for a in active if a[0] <= now]:
+                    _end_fault(robot, item[1])
+                    active.remove(item)
+            loop.run_cycle()
+            if loop.state.state is OperatingState.FAULT:
+                break
+            if progress is not None and now >= next_progress:
+                progress(min(1.0, now / t_end))
+                next_progress = now + 1.0
+            t_next += period
+            if plant.realtime and t_next < clock.now_s() - period:
+                t_next = clock.now_s()  # after a long stall, do not burst to catch up
+            clock.sleep_until(t_next)
+    if braking and loop.state.state is not OperatingState.FAULT:
+        hold = getattr(plant.link, "hold", None)
+        if callable(hold):
+            hold()
     wall = time.perf_counter() - wall0
-    plant.close()
+    close_error: str | None = None
+    try:
+        plant.close()
+    except (LinkError, OSError) as exc:
+        # The run has happened: a device that fails to close must not lose its summary.
+        close_error = f"closing the devices failed: {exc}"
     summary = summarise(sc, loop, trace, clock.now_s(), wall)
+    if interrupted.signum is not None:
+        summary["interrupted"] = signal.Signals(interrupted.signum).name
+    if close_error is not None:
+        summary["close_error"] = close_error
+    # The origin of [[faults]] t_s and of the trace's reference time (clock time, s).
+    summary["trajectory_t0_s"] = round(loop.reference_t0_s, 6)
+    if robot is not None:
+        # Faults the run ended before (a FAULT stopped it, or the start pose made the plan
+        # shorter than validated): said, not dropped silently.
+        index = {id(ev): i for i, ev in enumerate(sc.faults)}
+        for ev in pending:
+            summary["warnings"].append(
+                {
+                    "t_s": round(clock.now_s(), 4),
+                    "message": f"faults.{index[id(ev)]} ({ev.kind} at {ev.t_s:g} s) not applied: "
+                    "the run ended before it",
+                }
+            )
     if built.calibration is not None:
         summary["calibration"] = built.calibration
     if auto_hz is not None:
@@ -273,11 +372,28 @@ def smoothness(trace: RunTrace, period_s: float) -> dict[str, float]:
     acc = np.linalg.norm(np.diff(p, n=2, axis=0), axis=1) / period_s**2
     jm = mask[3:] & mask[:-3]
     am = mask[2:] & mask[:-2]
-    jerk = jerk[jm] if jm.any() else jerk
-    acc = acc[am] if am.any() else acc
+    jerk = jerk[jm]
+    acc = acc[am]
+    if jerk.size == 0 or acc.size == 0:
+        return {"cmd_jerk_rms_mm_s3": float("nan"), "cmd_accel_max_mm_s2": float("nan")}
     return {
         "cmd_jerk_rms_mm_s3": float(np.sqrt(np.mean(jerk**2))),
         "cmd_accel_max_mm_s2": float(acc.max()),
+    }
+
+
+def _share(n: int, total: int) -> float:
+    return round(n / total, 6) if total else 0.0
+
+
+def holds_summary(loop: ServoLoop) -> dict[str, Any]:
+    """Holds as a share of the ENABLED cycles, with their causes (cycles each)."""
+    st = loop.stats
+    n = sum(st.holds.values())
+    return {
+        "share": _share(n, st.enabled_cycles),
+        "cycles": n,
+        "causes": dict(sorted(st.holds.items())),
     }
 
 
@@ -287,7 +403,9 @@ def summarise(
     mask = np.asarray(trace.in_window, dtype=bool)
     if trace.t_s:
         err = np.linalg.norm(np.asarray(trace.p_true_mm) - np.asarray(trace.p_d_mm), axis=1)
-        err_w = err[mask] if mask.any() else err
+        # Only the motion proper: with no such cycle (paused during the approach) there is no
+        # statistic, not one over the calibration and the standstill.
+        err_w = err[mask]
     else:
         err_w = np.zeros(0)
     st = loop.stats
@@ -310,11 +428,21 @@ def summarise(
         },
         "cycle_us": {"p50": _pct(st.compute_us, 50), "p99": _pct(st.compute_us, 99)},
         "cycles": st.cycles,
+        "enabled_cycles": st.enabled_cycles,
         "overruns": st.overruns,
-        "holds": dict(st.holds),
+        "holds": holds_summary(loop),
+        "limited_share": _share(st.enabled_status.get("LIMITED", 0), st.enabled_cycles),
+        "tracker_latency_max_ms": round(st.max_latency_ms, 3),
+        "warnings": [{"t_s": round(t, 4), "message": m} for t, m in st.warnings],
         "tracker": dict(st.tracker_events),
         "state": loop.state.state.value,
         "faults": faults,
+        # Every state change of the run, with its reason (as the service streams them).
+        "events": [
+            {"t_s": round(ev.t_s, 4), "state": ev.state.value, "reason": ev.reason}
+            for ev in loop.state.history
+            if not ev.refused
+        ],
         "duration_s": float(sim_s),
         "wall_s": float(wall_s),
         "sim_speed": float(sim_s / wall_s) if wall_s > 0 else float("inf"),

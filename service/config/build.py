@@ -91,8 +91,10 @@ def plant_params(sc: Scenario) -> tuple[PlantParams, TrackerParams]:
     return plant, tracker
 
 
-def check_sections(sc: Scenario, source: str) -> None:
-    """Build every parameter object once so that a bad value fails at load time."""
+def check_sections(sc: Scenario, source: str, *, plan: bool = True) -> None:
+    """Build every parameter object once so that a bad value fails at load time; with
+    ``plan``, also the scenario's trajectory and faults (:func:`check_plan`; not for the
+    service, which plans each move as it comes, against the limits in force)."""
     try:
         manipulator_params(sc)
         plant_params(sc)
@@ -109,16 +111,160 @@ def check_sections(sc: Scenario, source: str) -> None:
             and sc.trajectory.file is None
         ):
             raise ScenarioError("trajectory: kind = 'waypoints' needs waypoints_mm or file")
+        if sc.trajectory.waypoints_mm is not None and sc.trajectory.file is not None:
+            raise ScenarioError(
+                "trajectory.waypoints_mm and trajectory.file: give one of them, not both"
+            )
         if sc.controller.type == "qp":
             solver_name(sc)
         if sc.hardware is not None:
             hardware_config(sc)
+        check_speeds(sc)
+        check_stale_thresholds(sc)
+        if plan:
+            check_plan(sc)
     except ScenarioError as exc:
         raise ScenarioError(f"{source}: {exc}") from None
 
 
+def check_speeds(sc: Scenario) -> None:
+    """The backlash offset's slew is reserved from each bending slider's speed limit
+    (service.control.compensation): a reserve as large as the limit leaves the controller
+    an empty speed range (lower > upper) and every cycle's step fails."""
+    c = sc.compensation
+    if not (c.identify or c.backlash_mm > 0.0):
+        return
+    params = manipulator_params(sc)
+    slider_max = min(params.motor_speed_max[2:])
+    if c.rate_mm_s >= slider_max:
+        raise ScenarioError(
+            f"compensation.rate_mm_s = {c.rate_mm_s:g} mm/s is reserved from the bending "
+            f"sliders' speed limit manipulator.motor_speed_max (slowest slider "
+            f"{slider_max:g} mm/s) and must be below it, or no motion is left"
+        )
+
+
+def check_stale_thresholds(sc: Scenario) -> None:
+    """The tracker monitors must let a live tracker through at the configured period. At a
+    cycle the newest frame is up to the tracker's latency plus one frame interval old, so
+    ``stale_hold_ms`` must exceed that; and after a jump of the model error the estimator
+    needs ``gate_reset_after`` frames to re-sync (one per cycle when the loop is slower than
+    the tracker), during which no sample is accepted, so ``stale_fault_ms`` and
+    ``hold_max_ms`` must exceed that time. (At controller.period_ms = 100 the loop paused a
+    live tracker as stale before this check.)"""
+    if sc.controller.loop != "closed":
+        return
+    tracker = plant_params(sc)[1]
+    latency_ms = (
+        sc.hardware.tracker_latency_ms if sc.hardware is not None else tracker.latency_s * 1e3
+    )
+    frame_ms = 1e3 / tracker.rate_hz
+    newest_ms = latency_ms + frame_ms
+    if sc.safety.tracker_latency_max_ms <= latency_ms:
+        raise ScenarioError(
+            f"safety.tracker_latency_max_ms = {sc.safety.tracker_latency_max_ms:g} ms is not "
+            f"above the tracker's own latency ({latency_ms:g} ms): every frame would be late"
+        )
+    if sc.safety.stale_hold_ms <= newest_ms:
+        raise ScenarioError(
+            f"safety.stale_hold_ms = {sc.safety.stale_hold_ms:g} ms: a live tracker's newest "
+            f"frame can be {newest_ms:.0f} ms old ({latency_ms:g} ms latency, "
+            f"{tracker.rate_hz:g} Hz): raise it above that"
+        )
+    resync_ms = latency_ms + sc.estimator.gate_reset_after * max(sc.controller.period_ms, frame_ms)
+    for name in ("stale_fault_ms", "hold_max_ms"):
+        v = getattr(sc.safety, name)
+        if v <= resync_ms:
+            raise ScenarioError(
+                f"safety.{name} = {v:g} ms: at controller.period_ms = "
+                f"{sc.controller.period_ms:g} the estimator needs {resync_ms:.0f} ms to re-sync "
+                f"(estimator.gate_reset_after = {sc.estimator.gate_reset_after} frames, one "
+                f"per {max(sc.controller.period_ms, frame_ms):.1f} ms, plus the latency), and "
+                "would stop a live tracker: raise it above that, or shorten the period"
+            )
+
+
+#: A target the IK cannot bring the tip closer to than this, within the limits, is refused.
+REACH_TOL_MM = 0.1
+
+
+def plan_targets(sc: Scenario, params: ManipulatorParams) -> list[tuple[str, np.ndarray]]:
+    """The points the trajectory must reach (cube vertices, waypoints or the target), named
+    for messages."""
+    tr = sc.trajectory
+    if tr.kind == "cube":
+        centre = np.asarray(
+            kinematics.default_cube_center_mm(params) if tr.center_mm is None else tr.center_mm,
+            dtype=float,
+        )
+        verts = trajectories.cube_vertices_mm(tr.edge_mm, centre)
+        return [(f"cube vertex {i}", np.asarray(v, dtype=float)) for i, v in enumerate(verts)]
+    if tr.kind == "waypoints":
+        pts = (
+            trajectories.load_waypoints(tr.file)
+            if tr.file is not None
+            else np.asarray(tr.waypoints_mm, dtype=float)
+        )
+        return [(f"waypoint {i}", np.asarray(p, dtype=float)) for i, p in enumerate(pts)]
+    return [("trajectory.target_mm", np.asarray(tr.target_mm, dtype=float))]
+
+
+def check_plan(sc: Scenario) -> None:
+    """Before anything moves: the reference as it would be planned from the nominal start
+    pose (every trajectory field, its file), every target reachable within the limits (IK
+    within the joint, polygon and stroke rows), and every timed fault inside the run."""
+    params = manipulator_params(sc)
+    chi0 = kinematics.rest_configuration(params)
+    ref = make_reference(sc, params, kinematics.tip_position_chi(params, chi0))
+    try:
+        targets = plan_targets(sc, params)
+    except (ValueError, OSError) as exc:
+        raise ScenarioError(f"trajectory: {exc}") from None
+    rows = kinematics.limit_rows(params, sc.limits.n_sides)
+    chi = chi0
+    for name, p in targets:
+        res = kinematics.solve_ik(params, p, chi, tol_mm=1e-6, n_sides=sc.limits.n_sides)
+        if not (res.within_limits and res.residual_mm <= REACH_TOL_MM):
+            y = rows.A @ res.chi
+            tol = 1e-6 * (1.0 + np.abs(y))
+            with np.errstate(invalid="ignore"):
+                at_bound = (y >= rows.upper - tol) | (y <= rows.lower + tol)
+            # One name per kind of row (the polygon's 16 sides are one bend limit).
+            binding = list(
+                dict.fromkeys(
+                    n.rstrip("0123456789").rstrip("_")
+                    for n, b in zip(rows.names, at_bound, strict=True)
+                    if b
+                )
+            )
+            raise ScenarioError(
+                f"trajectory: {name} {np.round(p, 2).tolist()} mm is out of reach within the "
+                f"limits: the nearest in-limit tip is {res.residual_mm:.2f} mm away, with "
+                f"{', '.join(binding) or 'no row'} at its bound; move or shrink the path, or "
+                "widen [limits]"
+            )
+        chi = res.chi
+    t_end = min(ref.duration_s + sc.settle_s, sc.max_duration_s)
+    for i, ev in enumerate(sc.faults):
+        if ev.t_s >= t_end:
+            raise ScenarioError(
+                f"faults.{i}.t_s = {ev.t_s:g} s: after the run's end ({t_end:.1f} s after the "
+                "trajectory starts, settle_s included); it would never take place"
+            )
+
+
 def solver_name(sc: Scenario) -> str:
     name = sc.controller.solver
+    if name == "pinv":
+        # Measured (issue 21): on the paper's cube it FAULTs on the tracking error in every
+        # case (0 g and 100 g, open and closed loop, 9-34 s into the cube).
+        raise ScenarioError(
+            'controller.solver = "pinv": the damped pseudoinverse ignores every hard limit, '
+            "so the governor has to scale its steps and the run does not complete a path "
+            "(the paper's cube FAULTs on the tracking error, open or closed loop, 0 or 100 g); "
+            'it is the baseline of `contiq bench qp`. Use "daqp" or "osqp", or '
+            'controller.type = "paper" for the paper\'s own law'
+        )
     try:
         qp.make_solver(name)
     except (ValueError, KeyError, ImportError) as exc:
@@ -143,6 +289,11 @@ def safety_params(sc: Scenario) -> SafetyParams:
             max_tracking_error_mm=s.max_tracking_error_mm,
             overrun_window=s.overrun_window,
             overrun_fault_count=s.overrun_fault_count,
+            hold_max_s=s.hold_max_ms * 1e-3,
+            hold_window_s=s.hold_window_s,
+            hold_duty_max=s.hold_duty_max,
+            tracker_latency_max_s=s.tracker_latency_max_ms * 1e-3,
+            solver_error_fault_count=s.solver_error_fault_count,
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None
@@ -471,13 +622,19 @@ class Plant:
         board does not answer); the old link is closed. Hardware only."""
         if self.hardware is None:
             raise LinkError("the simulator's link cannot be reconnected")
-        link = _board_link(self.hardware, self.clock, self.period_s)
+        # The operator's explicit command: a fault the board latched is cleared (RESET).
+        link = _board_link(self.hardware, self.clock, self.period_s, clear_fault=True)
         self.link.close()
         self.link = link
         return link
 
 
-def _board_link(cfg: HardwareConfig, clock: Clock, period_s: float) -> BoardLink:
+def _board_link(
+    cfg: HardwareConfig, clock: Clock, period_s: float, clear_fault: bool = False
+) -> BoardLink:
+    """The link to the board. A fault the board latched before we connected is cleared
+    only when ``clear_fault`` says so (an operator's explicit command); otherwise the link
+    reports it and the loop starts in FAULT with its name."""
     return BoardLink(
         *cfg.board,
         clock,
@@ -485,8 +642,36 @@ def _board_link(cfg: HardwareConfig, clock: Clock, period_s: float) -> BoardLink
             period_s=period_s,
             timeout_s=max(cfg.link_timeout_s, 3.0 * period_s),
             connect_timeout_s=cfg.connect_timeout_s,
+            reset_on_connect=clear_fault,
         ),
     )
+
+
+def clear_board_fault(address: str, connect_timeout_s: float = 5.0) -> str:
+    """``contiq board clear-fault``: connect to the board at ``address`` (udp://HOST:PORT),
+    clear a latched fault (RESET) and disconnect (the motors held); what was cleared."""
+    host, port = parse_udp_address(address)
+
+    def connect(reset: bool) -> BoardLink:
+        return BoardLink(
+            host,
+            port,
+            WallClock(),
+            BoardLinkParams(
+                period_s=CALIBRATION_PERIOD_S,
+                timeout_s=1.0,
+                connect_timeout_s=connect_timeout_s,
+                reset_on_connect=reset,
+            ),
+        )
+
+    link = connect(reset=False)
+    latched = link.fault
+    link.close()
+    if latched is None:
+        return f"udp://{host}:{port}: no fault latched"
+    connect(reset=True).close()  # the RESET the operator asked for
+    return f"udp://{host}:{port}: cleared {latched}"
 
 
 def open_drivers(sc: Scenario, clock: WallClock) -> Plant:
