@@ -29,6 +29,8 @@ from __future__ import annotations
 import itertools
 import math
 import tomllib
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -306,23 +308,60 @@ class Scenario(_Section):
         return v
 
 
-def format_validation(exc: ValidationError, source: str) -> ScenarioError:
+def validation_message(
+    exc: ValidationError,
+    heading: str,
+    prefix: str = "",
+    drop: Callable[[str], bool] | None = None,
+    secrets: tuple[str, ...] = (),
+) -> str:
+    """``heading:`` and one indented line per error, ``a.b.c: msg (got x)``: the field's
+    dotted path (after ``prefix``, the section the validated model is), the reason, the value.
+
+    ``drop`` leaves location parts out (pydantic appends a union member's name to the path,
+    which the user never wrote). An error of the whole document has no path: its reason alone
+    (its input would be the whole document). The input of a field named in ``secrets`` (a
+    token) is never shown.
+    """
     lines = []
     for err in exc.errors():
-        parts = [str(p) for p in err["loc"]]
+        loc = [str(p) for p in err["loc"]]
+        if drop is not None:
+            loc = [p for p in loc if not drop(p)]
         msg = str(err["msg"]).removeprefix("Value error, ")
         # A section's own check names the field it refused ("value: ..."): add it to the
         # path, so the message points at faults.2.value, not at faults.2.
         head, sep, rest = msg.partition(": ")
         if sep and head.isidentifier() and err["type"] == "value_error":
-            parts.append(head)
+            loc.append(head)
             msg = rest
-        loc = ".".join(parts) or "(top level)"
+        path = ".".join([prefix, *loc] if prefix else loc)
+        if not path:
+            lines.append(msg)
+            continue
         # Our own checks quote the value they refused; a whole section's input is noise.
-        own = err["type"] == "value_error" or not err["loc"]
-        got = "" if own else f" (got {err.get('input')!r})"
-        lines.append(f"{loc}: {msg}{got}")
-    return ScenarioError(f"{source}: invalid scenario:\n  " + "\n  ".join(lines))
+        hidden = err["type"] == "value_error" or (bool(loc) and loc[0] in secrets)
+        got = "" if hidden else f" (got {err.get('input')!r})"
+        lines.append(f"{path}: {msg}{got}")
+    return f"{heading}:\n  " + "\n  ".join(lines)
+
+
+def format_validation(exc: ValidationError, source: str) -> ScenarioError:
+    """A scenario's validation error, naming every bad field."""
+    return ScenarioError(validation_message(exc, f"{source}: invalid scenario"))
+
+
+def read_toml(
+    path: Path, what: str = "scenario file", error: type[ValueError] = ScenarioError
+) -> dict[str, Any]:
+    """The TOML document at ``path``; a missing or malformed file raises ``error`` naming the
+    file (``what`` says which kind was asked for)."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise error(f"{path}: no such {what}") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
 
 
 def parse_value(text: str) -> Any:

@@ -11,14 +11,19 @@ from __future__ import annotations
 import math
 import os
 import secrets
-import tomllib
 from pathlib import Path
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from service.config.load import scenario_from_dict
-from service.config.scenario import Scenario, ScenarioError, apply_overrides
+from service.config.scenario import (
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    read_toml,
+    validation_message,
+)
 
 TOKEN_ENV = "CONTIQ_TOKEN"
 MIN_TOKEN_CHARS = 16
@@ -124,13 +129,11 @@ def serve_config_from_dict(
     try:
         settings = ServeSettings.model_validate(serve)
     except ValidationError as exc:
-        lines = [
-            f"serve.{'.'.join(str(p) for p in e['loc'])}: {e['msg']}"
-            # A presented token is never printed, not even a wrong one.
-            + ("" if e["loc"][:1] == ("token",) else f" (got {e.get('input')!r})")
-            for e in exc.errors()
-        ]
-        raise ScenarioError(f"{source}: invalid config:\n  " + "\n  ".join(lines)) from None
+        # A presented token is never printed, not even a wrong one.
+        message = validation_message(
+            exc, f"{source}: invalid config", prefix="serve", secrets=("token",)
+        )
+        raise ScenarioError(message) from None
     # The service plans each move as it comes (service.api.engine), not [trajectory].
     return scenario_from_dict(raw, source, plan=False), settings
 
@@ -151,10 +154,5 @@ def load_serve_config(
     if path is not None:
         p = Path(path)
         source = str(p)
-        try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ScenarioError(f"{p}: no such config file") from None
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ScenarioError(f"{p}: not valid TOML: {exc}") from None
+        data = read_toml(p, "config file")
     return serve_config_from_dict(apply_overrides(data, overrides or []), source)

@@ -6,32 +6,36 @@ The driving process writes every record the moment it arrives (:class:`ResultSto
 
 Executors: :class:`LocalExecutor` (a ``concurrent.futures`` process pool; a worker process
 that dies is replaced, and the points it may have taken with it are rerun one by one so only
-the culprit is marked failed) and :class:`DaskExecutor` (``dask.distributed``; Dask itself
+the culprit is marked failed; an interrupted sweep terminates its workers, and a worker
+whose driver is gone exits by itself) and :class:`DaskExecutor` (``dask.distributed``; Dask itself
 retries work lost with a worker and reports a task that keeps killing workers).
 """
 
 from __future__ import annotations
 
-import functools
-import importlib.metadata
 import json
 import multiprocessing
+import os
+import signal
 import socket
-import subprocess
 import sys
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO, Any, Protocol
 
+from service import __version__
 from service.config.scenario import Scenario
 from service.experiments.spec import Point, Sweep, SweepError, Validator, default_validator
 from service.experiments.store import PointRecord, ResultStore
+from service.provenance import git_describe, provenance, utc_now, version_info
 
 RunFn = Callable[[Scenario], dict[str, Any]]
 
@@ -43,27 +47,10 @@ def default_run(sc: Scenario) -> dict[str, Any]:
     return run_scenario(sc).summary
 
 
-@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """``git describe`` of the source tree this process imported, else the package version."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        version = importlib.metadata.version("contiq")
-    except importlib.metadata.PackageNotFoundError:
-        version = "unknown"
-    if (root / ".git").exists():
-        try:
-            out = subprocess.run(
-                ["git", "-C", str(root), "describe", "--always", "--dirty", "--tags"],
-                capture_output=True,
-                text=True,
-                timeout=10,
-                check=True,
-            )
-            return f"{version}+{out.stdout.strip()}"
-        except (OSError, subprocess.SubprocessError):
-            pass
-    return version
+    """The package version, ``+`` the ``git describe`` of the checkout when there is one."""
+    git = git_describe()
+    return f"{__version__}+{git}" if git else __version__
 
 
 def flatten_metrics(summary: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -101,8 +88,31 @@ def _now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
 
 
-def failed_record(task: Task, error: str, wall_s: float = 0.0) -> PointRecord:
+def point_provenance(task: Task, sc: Scenario | None, started_utc: str) -> dict[str, Any]:
+    """The row's provenance (service.provenance); ``sc`` None: the point did not validate
+    here (no scenario hash), or validation is retried for a worker that died."""
+    if sc is None:
+        try:
+            sc = task.validate(task.point.data, f"point {task.point.index}")
+        except Exception:
+            return {
+                "seed": task.point.seed,
+                "version": version_info(),
+                "scenario_sha256": None,
+                "started_utc": started_utc,
+            }
+    return provenance(sc, started_utc)
+
+
+def failed_record(
+    task: Task,
+    error: str,
+    wall_s: float = 0.0,
+    sc: Scenario | None = None,
+    started_utc: str | None = None,
+) -> PointRecord:
     p = task.point
+    started = started_utc if started_utc is not None else utc_now()
     return PointRecord(
         p.id,
         p.index,
@@ -116,21 +126,27 @@ def failed_record(task: Task, error: str, wall_s: float = 0.0) -> PointRecord:
         wall_s,
         _now(),
         p.data,
+        point_provenance(task, sc, started),
     )
 
 
 def evaluate(task: Task) -> PointRecord:
     """Validate and run one point; an exception becomes a failed record naming it."""
     p = task.point
+    started_utc = utc_now()
     t0 = time.perf_counter()
+    sc: Scenario | None = None
     try:
         sc = task.validate(p.data, f"point {p.index}")
-        summary = task.run(sc)
+        # The run's own provenance (contiq run's summary has one) is the row's column, not
+        # a metric; the row's is made here, the same way, for any run function.
+        summary = {k: v for k, v in task.run(sc).items() if k != "provenance"}
         metrics = flatten_metrics(summary)
     except Exception as exc:
         tb = traceback.extract_tb(exc.__traceback__)
         where = f" (at {tb[-1].filename}:{tb[-1].lineno})" if tb else ""
-        return failed_record(task, f"{type(exc).__name__}: {exc}{where}", time.perf_counter() - t0)
+        error = f"{type(exc).__name__}: {exc}{where}"
+        return failed_record(task, error, time.perf_counter() - t0, sc, started_utc)
     return PointRecord(
         p.id,
         p.index,
@@ -144,6 +160,7 @@ def evaluate(task: Task) -> PointRecord:
         time.perf_counter() - t0,
         _now(),
         p.data,
+        point_provenance(task, sc, started_utc),
     )
 
 
@@ -155,8 +172,102 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
+class Interrupted(KeyboardInterrupt):
+    """A stop asked for by a signal (SIGINT or SIGTERM) while :func:`stop_on_signals` is on.
+
+    A ``KeyboardInterrupt`` so that code written for ^C treats SIGTERM the same way.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's convention for a process ended by a signal: 128 + its number."""
+        return 128 + self.signum
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[None]:
+    """Within: SIGINT and SIGTERM raise :class:`Interrupted` in the main thread.
+
+    SIGTERM's default action ends this process at once, before any ``finally`` could stop the
+    pool, and leaves the workers (and multiprocessing's resource tracker, which lives as long
+    as they hold its pipe) running. As an exception it unwinds through the executor, which
+    terminates its workers. Repeated signals are ignored while that cleanup runs (it is
+    bounded: terminate, join with a timeout, kill); the previous handlers come back on exit.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread may set handlers; the caller stops its pool itself
+        return
+    signums = (signal.SIGINT, signal.SIGTERM)
+    raised = False
+
+    def handler(signum: int, frame: object) -> None:
+        nonlocal raised
+        if not raised:
+            raised = True
+            raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, handler) for s in signums}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    # Reparenting means the driver is gone (even by SIGKILL, which no handler sees): a worker
+    # left behind would otherwise wait on the task queue forever.
+    while os.getppid() == parent_pid:
+        time.sleep(0.5)
+    os._exit(1)
+
+
+def _worker_init(parent_pid: int) -> None:
+    # A ^C at the terminal reaches the whole process group: the driver decides what it means
+    # (it stops the pool); a worker raising KeyboardInterrupt mid-point would only muddle it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
+
+
+def _new_pool(workers: int) -> ProcessPoolExecutor:
+    # Spawned, not forked: no inherited threads (numba, the telemetry sink) in the workers.
+    return ProcessPoolExecutor(
+        workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=_worker_init,
+        initargs=(os.getpid(),),
+    )
+
+
+def _end_pool(pool: ProcessPoolExecutor, *, now: bool) -> None:
+    """Shut ``pool`` down; ``now``: terminate its workers first instead of waiting for the
+    points they run (an interrupted sweep). No worker process is left either way."""
+    procs: list[multiprocessing.process.BaseProcess] = []
+    if now:
+        # ProcessPoolExecutor gets terminate_workers() in Python 3.14; before, its process
+        # table is the only handle on the workers.
+        procs = list((getattr(pool, "_processes", None) or {}).values())
+        for proc in procs:
+            proc.terminate()
+    pool.shutdown(wait=True, cancel_futures=True)
+    for proc in procs:
+        proc.join(5.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5.0)
+
+
 class LocalExecutor:
-    """A pool of ``workers`` processes on this machine (spawned: no inherited threads)."""
+    """A pool of ``workers`` processes on this machine (spawned: no inherited threads).
+
+    A worker that dies mid-point fails only that point (see :meth:`run`); an exception in the
+    consumer (:class:`Interrupted`, ^C) terminates the workers; a worker whose driver died
+    exits by itself.
+    """
 
     def __init__(self, workers: int = 1) -> None:
         if workers < 1:
@@ -166,15 +277,13 @@ class LocalExecutor:
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(
-                self.workers, mp_context=multiprocessing.get_context("spawn")
-            )
+            self._pool = _new_pool(self.workers)
         return self._pool
 
-    def _discard_pool(self) -> None:
+    def _discard_pool(self, *, now: bool = False) -> None:
         if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+            pool, self._pool = self._pool, None
+            _end_pool(pool, now=now)
 
     def run(self, tasks: Sequence[Task]) -> Iterator[PointRecord]:
         # At most `workers` points in flight: when a worker process dies (a segfault,
@@ -203,19 +312,26 @@ class LocalExecutor:
                     for task in suspects:
                         yield self._run_alone(task)
         except BaseException:
-            for fut in inflight:
-                fut.cancel()
+            # Interrupted (a signal) or ^C here, or the consumer gone (GeneratorExit: it
+            # raised, e.g. the signal landed while it stored a record): nothing will collect
+            # the points in flight, so end them now rather than wait for them.
+            if inflight:
+                self._discard_pool(now=True)
             raise
 
     @staticmethod
     def _run_alone(task: Task) -> PointRecord:
-        lone = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"))
+        lone = _new_pool(1)
+        finished = False
         try:
-            return lone.submit(evaluate, task).result()
+            rec = lone.submit(evaluate, task).result()
+            finished = True
+            return rec
         except BrokenProcessPool:
+            finished = True
             return failed_record(task, "worker process died while running this point")
         finally:
-            lone.shutdown(wait=True, cancel_futures=True)
+            _end_pool(lone, now=not finished)
 
     def close(self) -> None:
         self._discard_pool()
