@@ -156,11 +156,11 @@ class Weights:
     ½ λ χ̇ᵀSχ̇ + ½ μ (χ̇ − χ̇_prev)ᵀS(χ̇ − χ̇_prev) + ½ c (χ̇ − k_c(χ_rest − χ))ᵀC(...).
     """
 
-    task_weight: tuple[float, float, float] = (1.0, 1.0, 1.0)
-    damping: float = 1e-4
-    smoothing: float = 0.0
-    centering: float = 0.0
-    centering_rate_per_s: float = 1.0
+    task_weight: tuple[float, float, float]
+    damping: float
+    smoothing: float
+    centering: float
+    centering_rate_per_s: float
     chi_rest: tuple[float, ...] | None = None
     scale: tuple[float, ...] = (1.0,) * N_DOF
     centering_scale: tuple[float, ...] | None = None

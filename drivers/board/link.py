@@ -63,9 +63,9 @@ class BoardLinkParams:
     ``reset_on_connect`` send a RESET after the handshake (clears a fault latched before
     this host connected)."""
 
-    period_s: float = 0.002
-    timeout_s: float = 0.1
-    connect_timeout_s: float = 2.0
+    period_s: float
+    timeout_s: float
+    connect_timeout_s: float
     hello_interval_s: float = 0.05
     reset_on_connect: bool = True
 
@@ -95,9 +95,9 @@ class BoardLink:
         host: str,
         port: int,
         clock: Clock,
-        params: BoardLinkParams | None = None,
+        params: BoardLinkParams,
     ) -> None:
-        self.params = params or BoardLinkParams()
+        self.params = params
         self.clock = clock
         self.address = (host, int(port))
         self.stats = LinkStats()

@@ -76,8 +76,8 @@ class NdiTrackerParams:
     this from the previous tip is not taken for the tip (mm)."""
 
     rom_path: str
+    latency_s: float
     rate_hz: float = 60.0
-    latency_s: float = 0.014
     poll_hz: float = 250.0
     offset_window: int = 120
     reconnect_s: float = 0.2

@@ -90,11 +90,11 @@ class PaperParams:
     J·diag(1, L, 1, 1, 1, 1) (a feed of L mm counts like 1 rad), the same exchange rate as
     our QP's regularisers; L = 0 gives the unweighted pseudoinverse."""
 
-    v_lim_mm_s: float = 15.0
-    threshold_mm: float = 0.1
-    damping: float = 1e-4
-    epsilon: float = 1e-3
-    feed_length_mm: float = 100.0
+    v_lim_mm_s: float
+    threshold_mm: float
+    damping: float
+    epsilon: float
+    feed_length_mm: float
 
     def __post_init__(self) -> None:
         for name in ("v_lim_mm_s", "threshold_mm", "damping", "epsilon"):

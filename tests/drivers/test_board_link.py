@@ -34,6 +34,7 @@ HOME = np.array([0.0, 60.0, 0.0, 0.0, 0.0, 0.0])
 # watchdog arithmetic is tested on board time in test_board_protocol.py.
 PERIOD_S = 0.05
 TIMEOUT_S = 2.0  # host side: no telemetry for this long while commanding is a fault
+CONNECT_S = 2.0  # how long a handshake may take (s)
 DEADLINE_S = 10.0  # for something that must happen; only a failing test waits this long
 
 
@@ -91,7 +92,11 @@ def test_parse_udp_address() -> None:
 @pytest.mark.wallclock
 def test_round_trip(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S))
+    link = BoardLink(
+        *board.address,
+        clock,
+        BoardLinkParams(connect_timeout_s=CONNECT_S, period_s=PERIOD_S, timeout_s=TIMEOUT_S),
+    )
     assert isinstance(link, ActuatorLink)
     assert link.session == board.core.session
     sent: dict[int, np.ndarray] = {}
@@ -136,7 +141,12 @@ def test_lossy_network() -> None:
             host,
             port,
             clock,
-            BoardLinkParams(period_s=0.02, timeout_s=TIMEOUT_S, hello_interval_s=0.02),
+            BoardLinkParams(
+                connect_timeout_s=CONNECT_S,
+                period_s=0.02,
+                timeout_s=TIMEOUT_S,
+                hello_interval_s=0.02,
+            ),
         )
         sent: dict[int, np.ndarray] = {}
         states = stream(link, clock, 100, 0.02, sent)
@@ -166,7 +176,11 @@ def test_lossy_network() -> None:
 @pytest.mark.wallclock
 def test_board_reboot_faults_the_host(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S))
+    link = BoardLink(
+        *board.address,
+        clock,
+        BoardLinkParams(connect_timeout_s=CONNECT_S, period_s=PERIOD_S, timeout_s=TIMEOUT_S),
+    )
     sent: dict[int, np.ndarray] = {}
     stream(link, clock, 5, PERIOD_S, sent)
     assert wait_ack(link, max(sent)).fault is None
@@ -192,7 +206,11 @@ def test_board_reboot_faults_the_host(board: BoardServer) -> None:
 @pytest.mark.wallclock
 def test_host_silence_trips_the_watchdog_and_holds(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S))
+    link = BoardLink(
+        *board.address,
+        clock,
+        BoardLinkParams(connect_timeout_s=CONNECT_S, period_s=PERIOD_S, timeout_s=TIMEOUT_S),
+    )
     sent: dict[int, np.ndarray] = {}
     stream(link, clock, 5, PERIOD_S, sent)
     # Once the last command is answered, the motors are where it put them.
@@ -213,14 +231,18 @@ def test_host_silence_trips_the_watchdog_and_holds(board: BoardServer) -> None:
     link.close()
     # The latch persists until an explicit reset: a new link without reset is refused (it
     # learns the board's state in its handshake) ...
-    no_reset = BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S, reset_on_connect=False)
+    no_reset = BoardLinkParams(
+        connect_timeout_s=CONNECT_S, period_s=PERIOD_S, timeout_s=TIMEOUT_S, reset_on_connect=False
+    )
     link2 = BoardLink(*board.address, clock, no_reset)
     fault2 = link2.read_state().fault
     assert fault2 is not None and "watchdog" in fault2
     link2.close()
     # ... and a link that resets clears it.
     link3 = BoardLink(
-        *board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S)
+        *board.address,
+        clock,
+        BoardLinkParams(connect_timeout_s=CONNECT_S, period_s=PERIOD_S, timeout_s=TIMEOUT_S),
     )
     assert link3.read_state().fault is None
     assert board.core.state is BoardState.HOLDING
@@ -230,7 +252,11 @@ def test_host_silence_trips_the_watchdog_and_holds(board: BoardServer) -> None:
 @pytest.mark.wallclock
 def test_dead_board_faults_within_timeout(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=0.5))
+    link = BoardLink(
+        *board.address,
+        clock,
+        BoardLinkParams(connect_timeout_s=CONNECT_S, period_s=PERIOD_S, timeout_s=0.5),
+    )
     sent: dict[int, np.ndarray] = {}
     stream(link, clock, 5, PERIOD_S, sent)
     board.stop()
@@ -256,13 +282,22 @@ def test_connect_to_nothing_fails_clearly() -> None:
     port = s.getsockname()[1]
     s.close()
     with pytest.raises(LinkError, match="no reply from board"):
-        BoardLink("127.0.0.1", port, WallClock(), BoardLinkParams(connect_timeout_s=0.2))
+        BoardLink(
+            "127.0.0.1",
+            port,
+            WallClock(),
+            BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S, connect_timeout_s=0.2),
+        )
 
 
 @pytest.mark.wallclock
 def test_explicit_hold_disarms_the_watchdog_until_the_next_command(board: BoardServer) -> None:
     clock = WallClock()
-    link = BoardLink(*board.address, clock, BoardLinkParams(period_s=PERIOD_S, timeout_s=TIMEOUT_S))
+    link = BoardLink(
+        *board.address,
+        clock,
+        BoardLinkParams(connect_timeout_s=CONNECT_S, period_s=PERIOD_S, timeout_s=TIMEOUT_S),
+    )
     sent: dict[int, np.ndarray] = {}
     stream(link, clock, 5, PERIOD_S, sent)
     link.hold()

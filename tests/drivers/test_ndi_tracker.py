@@ -77,13 +77,13 @@ def test_parse_ndi_address() -> None:
 
 def test_params_validated(rom: str, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="no such ROM"):
-        NdiTrackerParams(rom_path=str(tmp_path / "nope.rom"))
+        NdiTrackerParams(latency_s=0.014, rom_path=str(tmp_path / "nope.rom"))
     big = tmp_path / "big.rom"
     big.write_bytes(b"x" * 2000)
     with pytest.raises(ValueError, match="2000 bytes"):
-        NdiTrackerParams(rom_path=str(big))
+        NdiTrackerParams(latency_s=0.014, rom_path=str(big))
     with pytest.raises(ValueError, match="poll_hz"):
-        NdiTrackerParams(rom_path=rom, poll_hz=0.0)
+        NdiTrackerParams(latency_s=0.014, rom_path=rom, poll_hz=0.0)
 
 
 @pytest.mark.wallclock
@@ -91,7 +91,7 @@ def test_samples_in_marker_frame_with_frame_times(rom: str) -> None:
     src = ClockedSource(latency_s=0.014)
     clock = WallClock()
     emu = VegaEmulator(src).start()
-    tr = NdiTracker(*emu.address, clock, NdiTrackerParams(rom_path=rom))
+    tr = NdiTracker(*emu.address, clock, NdiTrackerParams(latency_s=0.014, rom_path=rom))
     try:
         assert isinstance(tr, Tracker)
         assert tr.wait_connected(DEADLINE_S), tr.last_error
@@ -126,7 +126,7 @@ def test_samples_in_marker_frame_with_frame_times(rom: str) -> None:
 def test_missing_stray_and_missing_marker_are_invalid(rom: str) -> None:
     src = ClockedSource()
     emu = VegaEmulator(src).start()
-    tr = NdiTracker(*emu.address, WallClock(), NdiTrackerParams(rom_path=rom))
+    tr = NdiTracker(*emu.address, WallClock(), NdiTrackerParams(latency_s=0.014, rom_path=rom))
     try:
         assert tr.wait_connected(DEADLINE_S), tr.last_error
         assert wait_for(lambda: (s := tr.latest()) is not None and s.valid)
@@ -149,7 +149,9 @@ def test_reconnects_after_the_tracker_restarts(rom: str) -> None:
     src = ClockedSource()
     emu = VegaEmulator(src).start()
     host, port = emu.address
-    tr = NdiTracker(host, port, WallClock(), NdiTrackerParams(rom_path=rom, reconnect_s=0.05))
+    tr = NdiTracker(
+        host, port, WallClock(), NdiTrackerParams(latency_s=0.014, rom_path=rom, reconnect_s=0.05)
+    )
     try:
         assert tr.wait_connected(DEADLINE_S)
         assert wait_for(lambda: tr.latest() is not None)
@@ -175,7 +177,7 @@ def test_reconnects_after_the_tracker_restarts(rom: str) -> None:
 def test_wrong_device_is_refused(rom: str) -> None:
     emu = VegaEmulator(ClockedSource(), params=VegaEmulatorParams()).start()
     emu._cmd_ver = lambda args: ascii_reply("Aurora\n")  # type: ignore[method-assign]
-    tr = NdiTracker(*emu.address, WallClock(), NdiTrackerParams(rom_path=rom))
+    tr = NdiTracker(*emu.address, WallClock(), NdiTrackerParams(latency_s=0.014, rom_path=rom))
     try:
         assert wait_for(lambda: tr.last_error is not None)
         assert "not a Polaris Vega" in str(tr.last_error)

@@ -11,6 +11,7 @@ import numpy as np
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
+import qp
 from qp import Rows, StepLimits
 
 THETA_MAX_RAD = np.pi / 2
@@ -200,3 +201,16 @@ def directions(draw: st.DrawFn) -> NDArray[np.float64]:
     az = draw(floats(-np.pi, np.pi))
     r = np.sqrt(max(0.0, 1.0 - z * z))
     return np.array([r * np.cos(az), r * np.sin(az), z])
+
+
+def plain_weights(**values: object) -> qp.Weights:
+    """The QP's cost weights for these tests: unit task weight, λ = 1e-4, nothing else
+    (the controller's defaults live in the scenario schema, not in qp)."""
+    base: dict[str, object] = {
+        "task_weight": (1.0, 1.0, 1.0),
+        "damping": 1e-4,
+        "smoothing": 0.0,
+        "centering": 0.0,
+        "centering_rate_per_s": 1.0,
+    }
+    return qp.Weights(**(base | values))  # type: ignore[arg-type]

@@ -8,8 +8,9 @@ import pytest
 import qp_test_rows as R
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from qp_test_rows import plain_weights
 
-from qp import Problem, Status, Weights, build, make_solver
+from qp import Problem, Status, build, make_solver
 from qp.problem import check_and_repair
 
 BACKENDS = ("daqp", "osqp", "qpsolvers:osqp", "qpsolvers:daqp")
@@ -43,7 +44,7 @@ PREV_SCALE = np.array([1, 10, 1, 1, 1, 1])
 
 def _random_problem(seed: int, accel: bool) -> Problem:
     rng = np.random.default_rng(seed)
-    w = Weights(
+    w = plain_weights(
         task_weight=tuple(rng.uniform(0.2, 2.0, 3)),
         damping=float(10 ** rng.uniform(-4, 0)),
         smoothing=float(rng.choice([0.0, rng.uniform(0, 1)])),
@@ -62,7 +63,7 @@ def problems(draw: st.DrawFn) -> Problem:
     """The draws of :func:`_random_problem` as a strategy (normals within ±4σ), with and
     without the acceleration box."""
     accel = draw(st.booleans())
-    w = Weights(
+    w = plain_weights(
         task_weight=tuple(draw(R.vectors(3, 0.2, 2.0))),
         damping=10 ** draw(R.floats(-4.0, 0.0)),
         smoothing=draw(st.one_of(st.just(0.0), R.floats(0.0, 1.0))),
@@ -99,14 +100,16 @@ def test_pinv_is_eq_11() -> None:
     rng = np.random.default_rng(0)
     J = R.random_jacobian(rng)
     v = np.array([1.0, -2.0, 0.5])
-    p = build(J, v, np.array([0.0, 30, 0, 0, 0, 0]), np.zeros(6), 0.01, R.limits(), Weights())
+    p = build(J, v, np.array([0.0, 30, 0, 0, 0, 0]), np.zeros(6), 0.01, R.limits(), plain_weights())
     res = pinv.solve(p)
     assert res.status is Status.UNCONSTRAINED and "ignores constraints" in res.reason
     np.testing.assert_allclose(res.chi_dot, J.T @ np.linalg.solve(J @ J.T, v), rtol=1e-10)
     # σ_min below ε = 1e-3: the damped inverse with λ = 1e-4
     U, _, Vt = np.linalg.svd(J, full_matrices=False)
     Js = U @ np.diag([50.0, 1.0, 5e-4]) @ Vt
-    ps = build(Js, v, np.array([0.0, 30, 0, 0, 0, 0]), np.zeros(6), 0.01, R.limits(), Weights())
+    ps = build(
+        Js, v, np.array([0.0, 30, 0, 0, 0, 0]), np.zeros(6), 0.01, R.limits(), plain_weights()
+    )
     rs = pinv.solve(ps)
     np.testing.assert_allclose(
         rs.chi_dot, Js.T @ np.linalg.solve(Js @ Js.T + 1e-4 * np.eye(3), v), rtol=1e-10
@@ -120,7 +123,7 @@ def test_pinv_reports_the_rows_it_breaks() -> None:
     J[0, 2] = J[1, 3] = 50.0
     chi = np.array([0.0, 59.99, 0.0, 0.0, 0.0, 0.0])
     v = np.array([0.0, 0.0, 200.0])  # a fast feed toward the d limit
-    p = build(J, v, chi, np.zeros(6), 0.01, R.limits(), Weights())
+    p = build(J, v, chi, np.zeros(6), 0.01, R.limits(), plain_weights())
     res = make_solver("pinv").solve(p)
     assert "pos:d" in res.violated and "vel:motor_feed" in res.violated
     safe = make_solver("daqp").solve(p)

@@ -7,14 +7,15 @@ import pytest
 import qp_test_rows as R
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from qp_test_rows import plain_weights
 
-from qp import Weights, build, make_solver
+from qp import build, make_solver
 from qp.compiled import free_minimiser
 from qp.problem import _worst_slack, check_and_repair
 
 WEIGHTS = (
-    Weights(),
-    Weights(
+    plain_weights(),
+    plain_weights(
         task_weight=(1.0, 2.0, 0.5),
         damping=1e-3,
         smoothing=0.2,
@@ -90,7 +91,7 @@ def test_check_matches_the_numpy_slacks(
 ) -> None:
     # The compiled clip and slacks equal the NumPy ones; so do the verdict and the names.
     limits = R.limits(accel=True)
-    problem = build(J, v, chi, prev, 0.002, limits, Weights())
+    problem = build(J, v, chi, prev, 0.002, limits, plain_weights())
     x_raw = x_unit * spread
     x = np.minimum(np.maximum(x_raw, problem.l[:6]), problem.u[:6])
     _, _, worst = _worst_slack(problem, x)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import qp_test_rows as R
+from qp_test_rows import plain_weights
 
 from qp import Problem, Rows, Status, StepLimits, Weights, build, make_solver
 
@@ -19,7 +20,7 @@ def _problem(
     J = R.random_jacobian(rng)
     chi = np.array([0.0, 30.0, 0.1, -0.1, 0.2, 0.05])
     v = np.array([3.0, -2.0, 1.0])
-    p = build(J, v, chi, np.zeros(6), dt, limits or R.limits(), weights or Weights())
+    p = build(J, v, chi, np.zeros(6), dt, limits or R.limits(), weights or plain_weights())
     return p, J, v
 
 
@@ -43,13 +44,13 @@ def test_rows_validation_names_the_field() -> None:
 
 def test_weights_and_limits_validation() -> None:
     with pytest.raises(ValueError, match="damping"):
-        Weights(damping=0.0)
+        plain_weights(damping=0.0)
     with pytest.raises(ValueError, match="task_weight"):
-        Weights(task_weight=(1.0, -1.0, 1.0))
+        plain_weights(task_weight=(1.0, -1.0, 1.0))
     with pytest.raises(ValueError, match="chi_rest"):
-        Weights(centering=1.0)
+        plain_weights(centering=1.0)
     with pytest.raises(ValueError, match="smoothing"):
-        Weights(smoothing=float("nan"))
+        plain_weights(smoothing=float("nan"))
     with pytest.raises(ValueError, match="zero velocity"):
         StepLimits(velocity=Rows(("v",), np.eye(6)[:1], np.array([0.5]), np.array([1.0])))
     with pytest.raises(ValueError, match="accel_max"):
@@ -61,7 +62,7 @@ def test_weights_and_limits_validation() -> None:
 
 
 def test_cost_matrices_are_the_documented_ones() -> None:
-    w = Weights(
+    w = plain_weights(
         task_weight=(1.0, 2.0, 3.0),
         damping=0.01,
         smoothing=0.5,
@@ -85,7 +86,7 @@ def test_cost_matrices_are_the_documented_ones() -> None:
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_no_active_constraint_equals_damped_least_squares(backend: str) -> None:
-    w = Weights(task_weight=(1.0, 0.5, 2.0), damping=1e-2, smoothing=0.1)
+    w = plain_weights(task_weight=(1.0, 0.5, 2.0), damping=1e-2, smoothing=0.1)
     rng = np.random.default_rng(3)
     J = R.random_jacobian(rng)
     chi = np.array([0.0, 30.0, 0.1, -0.1, 0.2, 0.05])
@@ -104,7 +105,7 @@ def test_margin_ramp_bounds_the_approach_rate() -> None:
     lim = R.limits(margin_time_s=0.1)
     chi = np.array([0.0, 59.0, 0.0, 0.0, 0.0, 0.0])  # 1 mm below the d upper bound
     for dt in (0.002, 0.02, 0.5):
-        p = build(np.eye(3, 6), np.zeros(3), chi, np.zeros(6), dt, lim, Weights())
+        p = build(np.eye(3, 6), np.zeros(3), chi, np.zeros(6), dt, lim, plain_weights())
         i = p.hard_names.index("pos:d")
         tau = max(0.1, dt)
         assert p.hard_upper[i] == pytest.approx(1.0 / tau)
@@ -119,13 +120,13 @@ def test_row_already_broken_allows_only_motion_back() -> None:
     J = np.zeros((3, 6))
     J[2, 1] = 1.0
     J[0, 2] = J[1, 3] = J[0, 4] = J[1, 5] = 50.0
-    p = build(J, v_out, chi, np.zeros(6), 0.01, R.limits(), Weights())
+    p = build(J, v_out, chi, np.zeros(6), 0.01, R.limits(), plain_weights())
     i = p.hard_names.index("pos:d")
     assert p.hard_upper[i] == 0.0
     res = make_solver("daqp").solve(p)
     assert res.status is Status.LIMITED and "pos:d:upper" in res.active
     assert res.chi_dot[1] == pytest.approx(0.0, abs=1e-12)
-    back = build(J, -v_out, chi, np.zeros(6), 0.01, R.limits(), Weights())
+    back = build(J, -v_out, chi, np.zeros(6), 0.01, R.limits(), plain_weights())
     res_back = make_solver("daqp").solve(back)
     assert res_back.chi_dot[1] < -1.0  # moving back is allowed, at speed
 
@@ -135,7 +136,7 @@ def test_acceleration_box_and_braking_priority() -> None:
     J = R.random_jacobian(np.random.default_rng(2))
     chi = np.array([0.0, 30.0, 0.0, 0.0, 0.0, 0.0])
     prev = np.array([0.0, 10.0, 0.0, 0.0, 0.0, 0.0])
-    p = build(J, np.zeros(3), chi, prev, 0.01, lim, Weights())
+    p = build(J, np.zeros(3), chi, prev, 0.01, lim, plain_weights())
     assert not p.braking
     res = make_solver("daqp").solve(p)
     # a_max(d) = 100 mm/s², so one 10 ms cycle can shed at most 1 mm/s
@@ -143,7 +144,7 @@ def test_acceleration_box_and_braking_priority() -> None:
     assert "acc:d:lower" in res.active
     # 0.05 mm before the feed limit at 10 mm/s: the box cannot stop in time, so it yields
     near = np.array([0.0, 59.95, 0.0, 0.0, 0.0, 0.0])
-    pb = build(J, np.zeros(3), near, prev, 0.01, lim, Weights())
+    pb = build(J, np.zeros(3), near, prev, 0.01, lim, plain_weights())
     assert pb.braking
     rb = make_solver("daqp").solve(pb)
     assert near[1] + rb.chi_dot[1] * 0.01 <= 60.0 + 1e-9
@@ -171,7 +172,7 @@ def test_non_finite_input_gives_invalid_and_zero_velocity(
     else:
         value = bad
     args[field] = value
-    p = build(limits=R.limits(), weights=Weights(), **args)  # type: ignore[arg-type]
+    p = build(limits=R.limits(), weights=plain_weights(), **args)  # type: ignore[arg-type]
     assert not p.valid and field in p.reason
     res = make_solver(backend).solve(p)
     assert res.status is Status.INVALID
@@ -180,10 +181,14 @@ def test_non_finite_input_gives_invalid_and_zero_velocity(
 
 @pytest.mark.parametrize("backend", ("daqp", "pinv"))
 def test_malformed_input_gives_invalid(backend: str) -> None:
-    p = build(np.zeros((2, 6)), np.zeros(3), np.zeros(6), np.zeros(6), 0.01, R.limits(), Weights())
+    p = build(
+        np.zeros((2, 6)), np.zeros(3), np.zeros(6), np.zeros(6), 0.01, R.limits(), plain_weights()
+    )
     assert "J must have shape" in p.reason
     assert make_solver(backend).solve(p).status is Status.INVALID
-    p2 = build(np.zeros((3, 6)), np.zeros(3), np.zeros(6), np.zeros(6), 0.0, R.limits(), Weights())
+    p2 = build(
+        np.zeros((3, 6)), np.zeros(3), np.zeros(6), np.zeros(6), 0.0, R.limits(), plain_weights()
+    )
     assert "dt_s" in p2.reason
 
 
@@ -203,14 +208,14 @@ def test_margin_ramp_follows_the_cycle_time() -> None:
     chi = np.array([0.0, 30.0, 0.1, -0.1, 0.2, 0.05])
     v = np.array([3.0, -2.0, 1.0])
     for dt in (0.002, 0.01, 0.002, 0.05):
-        got = build(J, v, chi, np.zeros(6), dt, shared, Weights())
-        want = build(J, v, chi, np.zeros(6), dt, R.limits(margin_time_s=0.0), Weights())
+        got = build(J, v, chi, np.zeros(6), dt, shared, plain_weights())
+        want = build(J, v, chi, np.zeros(6), dt, R.limits(margin_time_s=0.0), plain_weights())
         np.testing.assert_array_equal(got.l, want.l)
         np.testing.assert_array_equal(got.u, want.u)
         np.testing.assert_array_equal(got.hard_lower, want.hard_lower)
         np.testing.assert_array_equal(got.hard_upper, want.hard_upper)
     # The position rows' rate bounds scale with 1/dt: halving dt doubles them.
-    a = build(J, v, chi, np.zeros(6), 0.01, shared, Weights())
-    b = build(J, v, chi, np.zeros(6), 0.005, shared, Weights())
+    a = build(J, v, chi, np.zeros(6), 0.01, shared, plain_weights())
+    b = build(J, v, chi, np.zeros(6), 0.005, shared, plain_weights())
     mp = shared.position.m
     np.testing.assert_allclose(b.hard_upper[:mp], 2.0 * a.hard_upper[:mp])

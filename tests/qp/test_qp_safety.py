@@ -8,9 +8,10 @@ import numpy as np
 import qp_test_rows as R
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from qp_test_rows import plain_weights
 
 import kinematics
-from qp import Rows, Status, StepLimits, Weights, build, make_solver
+from qp import Rows, Status, StepLimits, build, make_solver
 
 NORMAL_SPEED_MM_S = 10.0
 POS_TOL = 1e-9
@@ -64,7 +65,7 @@ def test_step_never_leaves_a_limit_test_rows(
 ) -> None:
     lim = R.limits(accel=accel, margin_time_s=margin)
     chi = R.push_out(inside, scale)
-    p = build(J, request, chi, prev, dt, lim, Weights())
+    p = build(J, request, chi, prev, dt, lim, plain_weights())
     for name, solver in SOLVERS.items():
         res = solver.solve(p)
         assert res.status in (Status.OK, Status.LIMITED, Status.SCALED), (name, res)
@@ -97,7 +98,7 @@ def test_step_never_leaves_a_limit_real_kinematics(
     )
     chi = R.push_out(inside, scale, KIN_CENTRE)
     J = kinematics.position_jacobian_chi(PARAMS, chi)
-    p = build(J, request, chi, prev, dt, lim, Weights())
+    p = build(J, request, chi, prev, dt, lim, plain_weights())
     q_before = ACT @ chi
     for name, solver in SOLVERS.items():
         res = solver.solve(p)
@@ -118,7 +119,9 @@ def test_closed_loop_run_into_a_limit_stays_inside() -> None:
     statuses = set()
     for _ in range(1000):
         J = kinematics.position_jacobian_chi(PARAMS, chi)
-        res = solver.solve(build(J, np.array([100.0, 0.0, 0.0]), chi, prev, dt, lim, Weights()))
+        res = solver.solve(
+            build(J, np.array([100.0, 0.0, 0.0]), chi, prev, dt, lim, plain_weights())
+        )
         statuses.add(res.status)
         chi = chi + res.chi_dot * dt
         prev = res.chi_dot

@@ -1,6 +1,7 @@
 """Per-coordinate regulariser scales: the unconstrained step matches the closed form."""
 
 import numpy as np
+from qp_test_rows import plain_weights
 
 import qp
 
@@ -14,7 +15,7 @@ def test_scaled_regularisers_match_closed_form() -> None:
     s = np.array([1.0, 1e-4, 1.0, 2.0, 1.0, 1.0])
     c = np.array([1.0, 0.0, 1.0, 1.0, 0.5, 1.0])
     rest = np.array([0.0, 60.0, 0.0, 0.0, 0.0, 0.0])
-    w = qp.Weights(
+    w = plain_weights(
         damping=1e-3,
         smoothing=1e-2,
         centering=0.1,
@@ -34,6 +35,6 @@ def test_scales_are_validated() -> None:
     import pytest
 
     with pytest.raises(ValueError, match="scale"):
-        qp.Weights(scale=(1.0, 0.0, 1.0, 1.0, 1.0, 1.0))
+        plain_weights(scale=(1.0, 0.0, 1.0, 1.0, 1.0, 1.0))
     with pytest.raises(ValueError, match="centering_scale"):
-        qp.Weights(centering_scale=(1.0, -1.0, 1.0, 1.0, 1.0, 1.0))
+        plain_weights(centering_scale=(1.0, -1.0, 1.0, 1.0, 1.0, 1.0))

@@ -9,6 +9,7 @@ import kinematics
 import qp
 from kinematics import compiled as kc
 from qp import compiled as qc
+from service.config import build
 from service.control import compiled as sc
 from service.control.safety import govern, violations
 
@@ -45,7 +46,13 @@ def test_kernels_compile_once_for_every_array_kind() -> None:
             position=qp.Rows.of(rows), velocity=qp.Rows.of(speed), accel_max=(1.0,) * 6
         )
         problem = qp.build(
-            variant(J.T).T, p * 0.0 + 1.0, c, np.zeros(6), 0.002, limits, qp.Weights()
+            variant(J.T).T,
+            p * 0.0 + 1.0,
+            c,
+            np.zeros(6),
+            0.002,
+            limits,
+            build.default_parameters().weights,
         )
         res = qp.make_solver("daqp").solve(problem)
         g = govern(c, variant(res.chi_dot), 0.002, rows, speed)

@@ -1,12 +1,14 @@
 """The paper's law: eq. (9)-(11), the threshold, the clamped pseudoinverse."""
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
 import kinematics
-from service.control.controllers import ControlInput, PaperController, PaperParams, damped_pinv
+from service.config import build
+from service.control.controllers import ControlInput, PaperController, damped_pinv
 
 P = kinematics.ManipulatorParams()
 ROWS = kinematics.limit_rows(P)
@@ -39,7 +41,9 @@ def test_eq11_switches_damping_on_sigma_min() -> None:
 
 
 def test_moves_at_v_lim_toward_the_target_and_stops_inside_the_threshold() -> None:
-    law = PaperController(P, PaperParams(v_lim_mm_s=15.0))
+    law = PaperController(
+        P, dataclasses.replace(build.default_parameters().paper_law, v_lim_mm_s=15.0)
+    )
     chi = np.array([0.0, 60.0, 0.2, 0.1, -0.1, 0.2])
     law.reset(chi)
     p = kinematics.tip_position_chi(P, chi)
@@ -52,7 +56,7 @@ def test_moves_at_v_lim_toward_the_target_and_stops_inside_the_threshold() -> No
 
 
 def test_a_coordinate_at_its_limit_is_frozen_and_the_rest_still_moves() -> None:
-    law = PaperController(P, PaperParams())
+    law = PaperController(P, build.default_parameters().paper_law)
     inner = P.theta_max_rad[1] * math.cos(math.pi / 16)
     psi = np.array([0.0, 60.0, 0.3, 0.0, inner, 0.0])
     chi = kinematics.psi_to_chi(psi)
