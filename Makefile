@@ -24,7 +24,7 @@ lint: install
 	$(BIN)/ruff format --check .
 
 typecheck: install
-	$(BIN)/mypy kinematics qp trajectories drivers service
+	$(BIN)/mypy kinematics qp trajectories drivers service bench examples
 
 pytest: install
 	$(BIN)/python -m pytest

@@ -42,7 +42,6 @@ from service.control.loop import CycleRecord, LoopParams, ServoLoop
 from service.telemetry import RerunTelemetry, TelemetryParams
 
 D = build.default_parameters()
-PARTS = {"safety": D.safety, "estimator": D.estimator, "backlash": D.backlash}
 
 Array = NDArray[np.float64]
 PERIOD_S = 0.002
@@ -92,7 +91,17 @@ def run(
     clock = WallClock()
     plant = IdealPlant(params, clock)
     ctrl = QPController(params, D.qp_law, D.weights)
-    loop = ServoLoop(params, plant, plant, clock, ctrl, LoopParams(PERIOD_S, "closed"), **PARTS)
+    loop = ServoLoop(
+        params,
+        plant,
+        plant,
+        clock,
+        ctrl,
+        LoopParams(PERIOD_S, "closed"),
+        safety=D.safety,
+        estimator=D.estimator,
+        backlash=D.backlash,
+    )
     tmp = tempfile.TemporaryDirectory()
     tel = RerunTelemetry(
         dataclasses.replace(tel_params, rrd_path=str(Path(tmp.name) / "bench.rrd")), params
