@@ -651,8 +651,8 @@ class Engine:
 
     def _cmd_state(self, cmd: str) -> StateCommandResponse:
         before = self.loop.state.state
-        if cmd == "home" and self._mode != "hold":
-            raise CommandError(409, f"home: busy ({self._mode}); cancel the motion first")
+        if cmd in ("home", "unhome") and self._mode != "hold":
+            raise CommandError(409, f"{cmd}: busy ({self._mode}); cancel the motion first")
         ev = self.loop.command(cmd)
         if ev.refused:
             raise CommandError(409, ev.reason)

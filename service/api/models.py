@@ -35,10 +35,14 @@ class StateCommandResponse(BaseModel):
 
 
 class OperatingStateResponse(BaseModel):
-    """CRTK operating state, with the ``busy`` and ``homed`` flags; ``mode`` is what
-    drives the reference: "hold", "move", "stopping" (a cancelled move braking) or "servo"."""
+    """CRTK operating state: ``state``, ``is_homed``, ``is_busy`` (``busy`` and ``homed``
+    are the same flags under their first-wave names, kept for existing clients); ``mode``
+    is what drives the reference: "hold", "move", "settling", "paused", "stopping" (a
+    cancelled move braking) or "servo"."""
 
     state: str
+    is_busy: bool
+    is_homed: bool
     busy: bool
     homed: bool
     fault_reason: str | None
@@ -65,6 +69,21 @@ class MeasuredCp(CartesianPosition):
     tracker_mm: list[float] | None = None
     tracker_frame: int = -1
     model_mm: list[float]
+
+
+class JointState(BaseModel):
+    """CRTK joint state of the six coordinates: ``name`` (units in the names), ``position``
+    (rad or mm), ``velocity`` (rad/s or mm/s; None where not measured), at loop time ``t_s``
+    (s). χ = [φ, d, u1x, u1y, u2x, u2y] are the control coordinates; ``psi`` gives the
+    paper's Ψ = [φ, d, θ1, δ1, θ2, δ2] of the same configuration."""
+
+    name: list[str]
+    position: list[float]
+    velocity: list[float] | None = None
+    psi_name: list[str]
+    psi: list[float]
+    t_s: float
+    source: str
 
 
 class MoveLimits(_Request):

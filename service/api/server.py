@@ -45,6 +45,7 @@ from service.api.models import (
     ErrorResponse,
     Gains,
     GainsUpdate,
+    JointState,
     MeasuredCp,
     MotionInfo,
     MoveCpRequest,
@@ -58,7 +59,7 @@ from service.api.models import (
 from service.config import build
 from service.config.scenario import Scenario, ScenarioError
 from service.config.serve import ServeSettings, resolve_token
-from service.control.loop import TelemetrySink
+from service.control.loop import TelemetrySink, status_code
 
 log = logging.getLogger("contiq.api")
 
@@ -249,6 +250,7 @@ def telemetry_message(engine: Engine, shape: bool) -> dict[str, Any]:
         "chi_dot": _vec(r.chi_dot),
         "motors": _vec(r.motors),
         "qp_status": r.qp_status,
+        "status_code": status_code(r.qp_status),
         "active": list(r.active),
         "governor_alpha": r.governor_alpha,
         "governor_limit": r.governor_limit,
@@ -320,6 +322,8 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
         s = _snap(engine)
         return OperatingStateResponse(
             state=s.record.state.value,
+            is_busy=s.busy,
+            is_homed=s.homed,
             busy=s.busy,
             homed=s.homed,
             fault_reason=s.fault_reason,
@@ -345,6 +349,19 @@ def create_app(engine: Engine, token: str, on_ready: Callable[[], None] | None =
             tracker_frame=r.tracker_frame,
             model_mm=_vec(r.p_model_mm),
         )
+
+    @app.get("/v1/measured_js", response_model=JointState)
+    async def measured_js() -> JointState:
+        """The configuration the motors measure (encoders through the inverse motor map)."""
+        s = _snap(engine)
+        chi = engine.loop.chi_from_motors(s.record.motors_measured)
+        return _joint_state(chi, None, s.record.t_s, "measured (motor encoders)")
+
+    @app.get("/v1/setpoint_js", response_model=JointState)
+    async def setpoint_js() -> JointState:
+        """The commanded configuration χ_cmd and its rate this cycle."""
+        r = _snap(engine).record
+        return _joint_state(r.chi, r.chi_dot, r.t_s, "setpoint")
 
     @app.get("/v1/setpoint_cp", response_model=CartesianPosition)
     async def setpoint_cp() -> CartesianPosition:
@@ -569,6 +586,23 @@ async def _forward_events(ws: WebSocket, engine: Engine, seq: int) -> None:
         raise
     except Exception as exc:  # the client went away: the receive loop ends the stream
         log.debug("servo_cp events: %s", exc)
+
+
+CHI_NAMES = ["phi_rad", "d_mm", "u1x_rad", "u1y_rad", "u2x_rad", "u2y_rad"]
+PSI_NAMES = ["phi_rad", "d_mm", "theta1_rad", "delta1_rad", "theta2_rad", "delta2_rad"]
+
+
+def _joint_state(chi: Any, chi_dot: Any, t_s: float, source: str) -> JointState:
+    chi = np.asarray(chi, dtype=float)
+    return JointState(
+        name=CHI_NAMES,
+        position=_vec(chi),
+        velocity=None if chi_dot is None else _vec(chi_dot),
+        psi_name=PSI_NAMES,
+        psi=_vec(kinematics.chi_to_psi(chi)),
+        t_s=t_s,
+        source=source,
+    )
 
 
 def _last_meas(engine: Engine) -> list[float] | None:

@@ -97,6 +97,31 @@ class CycleRecord(NamedTuple):
     compute_us: float
     overrun: bool
     hold_reason: str | None
+    #: The motor positions the link reported this cycle (encoders), None if it failed.
+    motors_measured: Array | None = None
+
+
+#: One table of the per-cycle statuses (``CycleRecord.qp_status``) with numeric codes, in
+#: the manner of MoveIt Servo's status codes: ≥ 0 the robot moves as commanded or holds on
+#: purpose, < 0 the step failed and the robot holds (zero velocity). docs/qp.md explains
+#: each one.
+STATUS_CODES: dict[str, int] = {
+    "OK": 0,  # the QP's step, no hard row active
+    "LIMITED": 1,  # decelerating for a limit: a hard row active, motion goes on
+    "SCALED": 2,  # the solver's answer was repaired into the limits
+    "UNCONSTRAINED": 3,  # the paper's law (pseudoinverse); the governor keeps the limits
+    "AT_TARGET": 4,  # the paper's law inside its threshold: no motion
+    "IDLE": 5,  # not ENABLED: no motion commanded
+    "HOLD": 6,  # ENABLED but halting: a monitor holds (stale tracker, non-finite input, ...)
+    "INVALID": -1,  # malformed or non-finite input or output: halt
+    "INFEASIBLE": -2,  # the solver failed: halt
+    "ERROR": -3,  # the controller raised: halt
+}
+
+
+def status_code(status: str) -> int:
+    """The numeric code of a per-cycle status (``STATUS_CODES``); -99 for an unknown one."""
+    return STATUS_CODES.get(status, -99)
 
 
 class TelemetrySink(Protocol):
@@ -265,6 +290,14 @@ class ServoLoop:
             self.hold_monitor = self._hold_monitor()
         self.controller.set_limits(self.position_rows, self.velocity_rows)
 
+    def chi_from_motors(self, motors: Array | None) -> Array | None:
+        """The configuration χ the motor positions ``motors`` stand for (the inverse of the
+        motor map m = G M χ; compensation offsets included as measured); None for None."""
+        if motors is None:
+            return None
+        out: Array = np.linalg.solve(self.M, np.asarray(motors, dtype=float))
+        return out
+
     def set_plant_model(self, plant_hz: float) -> None:
         """The estimator's expected tip response: its natural frequency (Hz), e.g. after
         estimating it from the static sag."""
@@ -406,9 +439,11 @@ class ServoLoop:
                     meas_pos = sample.position_mm
 
         # 2. motors
+        motors_measured: Array | None = None
         try:
             mstate = self.link.read_state()
             link_fault = mstate.fault
+            motors_measured = mstate.positions
         except Exception as exc:  # a dead link must fault the loop, never crash it
             link_fault = f"link read failed: {exc}"
         if link_fault is not None and self.state.state is not OperatingState.FAULT:
@@ -568,6 +603,7 @@ class ServoLoop:
             compute_us,
             overran,
             hold,
+            motors_measured,
         )
         if self.telemetry is not None:
             self.telemetry.submit(rec)

@@ -28,6 +28,7 @@ class StateCommand(enum.StrEnum):
     PAUSE = "pause"
     RESUME = "resume"
     HOME = "home"
+    UNHOME = "unhome"
 
 
 _ALLOWED: dict[StateCommand, frozenset[OperatingState]] = {
@@ -36,6 +37,9 @@ _ALLOWED: dict[StateCommand, frozenset[OperatingState]] = {
     StateCommand.PAUSE: frozenset({OperatingState.ENABLED}),
     StateCommand.RESUME: frozenset({OperatingState.PAUSED}),
     StateCommand.HOME: frozenset({OperatingState.ENABLED}),
+    StateCommand.UNHOME: frozenset(
+        {OperatingState.DISABLED, OperatingState.ENABLED, OperatingState.PAUSED}
+    ),
 }
 
 _TARGET: dict[StateCommand, OperatingState] = {
@@ -45,6 +49,7 @@ _TARGET: dict[StateCommand, OperatingState] = {
     StateCommand.RESUME: OperatingState.ENABLED,
     StateCommand.HOME: OperatingState.ENABLED,
 }
+# unhome (CRTK) clears the homed flag and leaves the state as it is.
 
 
 @dataclass(frozen=True)
@@ -92,7 +97,10 @@ class StateMachine:
             )
             self.history.append(ev)
             return ev
-        self.state = _TARGET[c]
+        if c is StateCommand.UNHOME:
+            self.homed = False
+        else:
+            self.state = _TARGET[c]
         if c is StateCommand.DISABLE:
             self.busy = False
             self._busy_deadline_s = None

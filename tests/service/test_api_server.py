@@ -245,3 +245,18 @@ def test_websockets_need_the_token(server: ServerProcess) -> None:
         with pytest.raises(Exception) as exc:
             connect(server.url.replace("http", "ws") + path, open_timeout=5.0)
         assert "403" in str(exc.value)
+
+
+def test_crtk_joint_state_and_flags(client: Client) -> None:
+    st = client.operating_state()
+    assert st["is_busy"] == st["busy"] and st["is_homed"] == st["homed"]
+    js = client.get("/v1/setpoint_js")
+    ms = client.get("/v1/measured_js")
+    assert js["name"] == ["phi_rad", "d_mm", "u1x_rad", "u1y_rad", "u2x_rad", "u2y_rad"]
+    assert js["psi_name"][2] == "theta1_rad" and len(js["psi"]) == 6
+    # At rest the encoders read what was commanded (the ideal transmission of the default
+    # simulator, within its play).
+    assert np.allclose(ms["position"], js["position"], atol=0.05)
+    assert ms["velocity"] is None and len(js["velocity"]) == 6
+    client.state_command("unhome")
+    assert client.operating_state()["is_homed"] is False

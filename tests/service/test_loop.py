@@ -343,3 +343,25 @@ def test_a_target_beyond_the_limits_is_reported_while_moving() -> None:
     limited = loop.stats.enabled_status["LIMITED"] / loop.stats.enabled_cycles
     assert 0.2 < limited <= 1.0
     assert sum(loop.stats.violations.values()) == 0
+
+
+def test_every_per_cycle_status_has_one_numeric_code() -> None:
+    import qp
+    from service.control.loop import STATUS_CODES, status_code
+
+    # Every status a QP backend can return, and the loop's own.
+    for s in qp.Status:
+        assert s.name in STATUS_CODES, s
+    for s in ("HOLD", "IDLE", "ERROR", "AT_TARGET"):
+        assert s in STATUS_CODES
+    assert len(set(STATUS_CODES.values())) == len(STATUS_CODES)  # one code each
+    # Halting statuses are negative, moving or holding on purpose are not.
+    assert status_code("LIMITED") > 0 and status_code("ERROR") < 0 and status_code("?") == -99
+    robot = IdealRobot(P)
+    loop = make_loop(robot)
+    loop.run_until(0.01)
+    loop.command("enable")
+    loop.set_reference(short_line(loop))
+    loop.run_until(0.2)
+    seen = set(loop.stats.status_counts)
+    assert seen and all(status_code(s) != -99 for s in seen), seen

@@ -29,6 +29,7 @@ def test_enable_pause_resume_disable() -> None:
         (OperatingState.PAUSED, "pause"),
         (OperatingState.FAULT, "enable"),
         (OperatingState.FAULT, "resume"),
+        (OperatingState.FAULT, "unhome"),
     ],
 )
 def test_disallowed_transitions_are_refused_with_reason(state: OperatingState, cmd: str) -> None:
@@ -72,3 +73,12 @@ def test_busy_finishes_and_sets_homed() -> None:
     sm.begin_busy("homing", 0.0, timeout_s=2.0)
     sm.end_busy(1.0, homed=True)
     assert sm.homed and not sm.busy and sm.tick(5.0) is None
+
+
+def test_unhome_clears_homed_and_keeps_the_state() -> None:
+    sm = StateMachine(state=OperatingState.ENABLED)
+    sm.begin_busy("home", 0.0, 5.0)
+    sm.end_busy(1.0, homed=True)
+    assert sm.homed
+    ev = sm.command("unhome", 2.0)
+    assert not ev.refused and not sm.homed and sm.state is OperatingState.ENABLED
