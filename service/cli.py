@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -143,6 +144,26 @@ EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
 _DEVICE_FAULTS = ("actuator link:", "tracker:")
 
 
+@contextlib.contextmanager
+def progress_bar(wanted: bool, total: int, desc: str, unit: str) -> Iterator[Any]:
+    """A tqdm bar on stderr when ``wanted`` and stderr is a terminal; else a silent stand-in
+    (``--json`` output and logs stay clean)."""
+    if wanted and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        with tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, leave=False) as bar:
+            yield bar
+        return
+    yield _NoBar()
+
+
+class _NoBar:
+    n = 0
+
+    def update(self, k: int = 1) -> None:
+        self.n += k
+
+
 def finite_or_none(value: Any) -> Any:
     """``value`` with every non-finite float (NaN, ±inf) replaced by None, recursively: JSON
     has no NaN, and a statistic of no samples is "none", not a number."""
@@ -180,7 +201,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from service.runner import run_scenario
 
     sc = load_scenario(args.scenario, (args.set or []) + _telemetry_overrides(args))
-    res = run_scenario(sc)
+    with progress_bar(not args.json, 100, f"contiq run {sc.name}", "%") as bar:
+
+        def progress(fraction: float) -> None:
+            bar.update(round(100 * fraction) - bar.n)
+
+        res = run_scenario(sc, progress=progress)
     if args.json:
         print(strict_json(res.summary))
     else:
@@ -208,13 +234,20 @@ def _cmd_paper(args: argparse.Namespace) -> int:
 
     base = apply_overrides({}, (args.set or []) + _telemetry_overrides(args))
 
-    def progress(msg: str) -> None:
-        if not args.json:
-            print("  " + msg, flush=True)
-
     if not args.json:
         print("contiq paper: 8 cube runs ({paper, qp} x {open, closed} x {0 g, 100 g})", flush=True)
-    runs, traces = run_paper(workers=args.workers, base=base, progress=progress)
+    with progress_bar(not args.json, 8, "contiq paper", "run") as bar:
+
+        def progress(msg: str) -> None:
+            if args.json:
+                return
+            if isinstance(bar, _NoBar):
+                print("  " + msg, flush=True)  # not a terminal: one line per finished run
+            else:
+                bar.write("  " + msg)
+            bar.update(1)
+
+        runs, traces = run_paper(workers=args.workers, base=base, progress=progress)
     if args.out:
         path = write_report(runs, traces, Path(args.out))
         if not args.json:

@@ -27,8 +27,33 @@ def scenario_from_dict(
     return sc
 
 
+#: Scenario fields that name a file to read: a relative path in the file is relative to the
+#: scenario file's folder (where its author put it), not to wherever contiq was started.
+FILE_FIELDS = (("hardware", "rom"), ("trajectory", "file"))
+#: Overrides of these sections do not change what the run is (where its telemetry goes).
+_NAME_NEUTRAL = ("telemetry.",)
+
+
+def resolve_files(data: dict[str, Any], base: Path) -> dict[str, Any]:
+    """``data`` with the relative file paths of FILE_FIELDS made relative to ``base``."""
+    out = dict(data)
+    for section, key in FILE_FIELDS:
+        table = out.get(section)
+        if isinstance(table, dict) and isinstance(table.get(key), str):
+            value = Path(table[key]).expanduser()
+            if not value.is_absolute():
+                out[section] = {**table, key: str(base / value)}
+    return out
+
+
 def load_scenario(path: str | Path, overrides: list[str] | None = None) -> Scenario:
-    """Read, override and validate a scenario file."""
+    """Read, override and validate a scenario file. File paths in the file are relative to
+    its folder; paths given as overrides (typed in a shell) to the working directory. A run
+    changed by overrides says so in its name (``name [a.b=v, ...]``) unless one sets it."""
     p = Path(path)
-    data = read_toml(p, "scenario file")
-    return scenario_from_dict(apply_overrides(data, overrides or []), str(p))
+    data = resolve_files(read_toml(p, "scenario file"), p.resolve().parent)
+    items = list(overrides or [])
+    changed = [o.strip() for o in items if not o.strip().startswith(_NAME_NEUTRAL)]
+    if changed and not any(o.partition("=")[0].strip() == "name" for o in changed):
+        data["name"] = f"{data.get('name', 'scenario')} [{', '.join(changed)}]"
+    return scenario_from_dict(apply_overrides(data, items), str(p))

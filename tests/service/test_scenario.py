@@ -246,3 +246,27 @@ def test_the_pinv_solver_is_refused_for_runs() -> None:
     with pytest.raises(ScenarioError, match=r'controller\.solver = "pinv".*bench qp'):
         scenario_from_dict({"controller": {"solver": "pinv"}})
     scenario_from_dict({"controller": {"type": "paper", "period_ms": 20.0}})
+
+
+def test_files_in_a_scenario_are_relative_to_it_and_overrides_name_the_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from service.config.load import load_scenario
+
+    folder = tmp_path / "study"
+    folder.mkdir()
+    (folder / "pts.csv").write_text("0,0,205\n10,0,205\n", encoding="utf-8")
+    (folder / "s.toml").write_text(
+        'version = 1\nname = "line"\n[trajectory]\nkind = "waypoints"\nfile = "pts.csv"\n',
+        encoding="utf-8",
+    )
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    sc = load_scenario(folder / "s.toml")
+    assert Path(sc.trajectory.file or "") == folder / "pts.csv"
+    assert sc.name == "line"
+    tuned = load_scenario(folder / "s.toml", ["controller.gain_1_s=8.0", "telemetry.spawn=false"])
+    assert tuned.name == "line [controller.gain_1_s=8.0]"
+    named = load_scenario(folder / "s.toml", ["controller.gain_1_s=8.0", "name='mine'"])
+    assert named.name == "mine"
