@@ -4,7 +4,7 @@ VENV    ?= .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: all install test lint typecheck pytest demo docs-check clean
+.PHONY: all install test lint typecheck pytest demo docs-check readme-check clean
 
 all: test
 
@@ -38,6 +38,10 @@ demo: install
 # part of `make test`).
 docs-check: install
 	$(BIN)/python bench/docs_check.py
+
+# Walk README.md top to bottom on the simulator (quick copies of the long experiments).
+readme-check: install
+	$(BIN)/python bench/readme_check.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
