@@ -83,6 +83,8 @@ def _run_case(args: tuple[str, str, int, dict[str, Any] | None]) -> tuple[dict[s
         "p_true_mm": np.asarray(tr.p_true_mm),
         "in_window": np.asarray(tr.in_window),
         "meas_t_s": np.asarray(tr.meas_t_s),
+        # The tracker's positions: the paper's Fig. 6 and 7 plot these, not the true tip.
+        "meas_mm": np.asarray(tr.meas_mm, dtype=float).reshape(-1, 3),
         "meas_err_mm": np.asarray(tr.meas_err_mm),
     }
     summary = dict(res.summary)
@@ -160,45 +162,99 @@ def write_report(runs: list[dict[str, Any]], traces: list[Any], out: Path) -> Pa
 
 
 def _figures(runs: list[dict[str, Any]], traces: list[Any], out: Path) -> list[Path]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     paths: list[Path] = []
+    for stem, fig in build_figures(runs, traces):
+        p = out / f"{stem}.png"
+        fig.savefig(p, dpi=110)
+        paths.append(p)
+    return paths
+
+
+# The target is drawn last and above everything: under the closed-loop line (which follows it
+# within a millimetre) it would otherwise be invisible.
+TARGET_ZORDER = 10.0
+
+
+def _equal_aspect_3d(ax: Any, points_mm: list[np.ndarray]) -> None:
+    """Limits at the data's extent and a box in proportion to it: one mm is one mm on every
+    axis, so the cube looks like a cube (matplotlib's default box is a unit cube whatever the
+    ranges)."""
+    pts = np.vstack([p for p in points_mm if len(p)])
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    # A flat direction (all points in one plane) still needs a non-zero extent.
+    span = np.maximum(hi - lo, 1e-3 * max(float(np.max(hi - lo)), 1.0))
+    mid = (lo + hi) / 2.0
+    lo, hi = mid - span / 2.0, mid + span / 2.0
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+    ax.set_zlim(lo[2], hi[2])
+    ax.set_box_aspect(tuple(float(x) for x in span))
+
+
+def build_figures(runs: list[dict[str, Any]], traces: list[Any]) -> list[tuple[str, Any]]:
+    """One figure per (controller, load) present in ``runs``, as (file stem, Figure): left the
+    3-D path (target, and per loop the tracker's measured tip as the paper's Fig. 6 and 7 plot
+    it, and the simulator's true tip), right the error against time (true every cycle,
+    measured at each tracker frame)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    out: list[tuple[str, Any]] = []
     for ctrl in ("paper", "qp"):
         for load in (0, 100):
-            fig = plt.figure(figsize=(11, 4.8))
-            ax = fig.add_subplot(1, 2, 1, projection="3d")
+            cases = [
+                (r, tr)
+                for r, tr in zip(runs, traces, strict=True)
+                if r["controller"] == ctrl and int(r["load_g"]) == load
+            ]
+            if not cases:
+                continue
+            fig = Figure(figsize=(11, 4.8))
+            FigureCanvasAgg(fig)
+            # computed_zorder=False: a 3-D axes otherwise orders artists by depth and ignores
+            # zorder, and the target would again disappear under the closed-loop line.
+            ax = fig.add_subplot(1, 2, 1, projection="3d", computed_zorder=False)
             ax2 = fig.add_subplot(1, 2, 2)
-            target_drawn = False
-            for r, tr in zip(runs, traces, strict=True):
-                if r["controller"] != ctrl or r["load_g"] != load:
-                    continue
-                m = tr["in_window"]
-                if not target_drawn:
-                    pd = tr["p_d_mm"][m]
-                    ax.plot(pd[:, 0], pd[:, 1], pd[:, 2], "g-", lw=1.0, label="target")
-                    target_drawn = True
-                pt = tr["p_true_mm"][m]
-                col = "r" if r["loop"] == "open" else "b"
-                ax.plot(pt[:, 0], pt[:, 1], pt[:, 2], col + "-", lw=0.8, label=f"{r['loop']} loop")
-                err = np.linalg.norm(tr["p_true_mm"] - tr["p_d_mm"], axis=1)
-                t = tr["t_s"]
-                ax2.plot(t[m], err[m], col + "-", lw=0.8, label=f"{r['loop']} loop")
+            shown: list[np.ndarray] = []
+            target: np.ndarray | None = None
+            for r, tr in cases:
+                m = np.asarray(tr["in_window"], dtype=bool)
+                if target is None:
+                    target = np.asarray(tr["p_d_mm"])[m]
+                col = "tab:red" if r["loop"] == "open" else "tab:blue"
+                pt = np.asarray(tr["p_true_mm"])[m]
+                ax.plot(
+                    pt[:, 0], pt[:, 1], pt[:, 2], "-", color=col, lw=0.6, alpha=0.5,
+                    label=f"{r['loop']} loop, true tip", zorder=2.0,
+                )  # fmt: skip
+                pm = np.asarray(tr.get("meas_mm", np.zeros((0, 3))), dtype=float).reshape(-1, 3)
+                ax.plot(
+                    pm[:, 0], pm[:, 1], pm[:, 2], ".", color=col, ms=1.5,
+                    label=f"{r['loop']} loop, measured (tracker)", zorder=3.0,
+                )  # fmt: skip
+                shown += [pt, pm]
+                err = np.linalg.norm(np.asarray(tr["p_true_mm"]) - np.asarray(tr["p_d_mm"]), axis=1)
+                t = np.asarray(tr["t_s"])
+                ax2.plot(t[m], err[m], "-", color=col, lw=0.6, alpha=0.6,
+                         label=f"{r['loop']} loop, true")  # fmt: skip
+                ax2.plot(np.asarray(tr["meas_t_s"]), np.asarray(tr["meas_err_mm"]), ".",
+                         color=col, ms=2.0, label=f"{r['loop']} loop, measured")  # fmt: skip
+            assert target is not None
+            ax.plot(
+                target[:, 0], target[:, 1], target[:, 2], "-", color="tab:green", lw=1.2,
+                label="target", zorder=TARGET_ZORDER,
+            )  # fmt: skip
+            _equal_aspect_3d(ax, [target, *shown])
             ax.set_xlabel("x (mm)")
             ax.set_ylabel("y (mm)")
             ax.set_zlabel("z (mm)")
-            ax.legend(loc="upper left", fontsize=8)
+            ax.legend(loc="upper left", fontsize=7)
             ax2.set_xlabel("time (s)")
-            ax2.set_ylabel("true tip error (mm)")
+            ax2.set_ylabel("tip error (mm)")
             ax2.set_yscale("log")
             ax2.grid(True, which="both", alpha=0.3)
-            ax2.legend(fontsize=8)
+            ax2.legend(fontsize=7)
             fig.suptitle(f"{ctrl} controller, {load} g at the tip")
             fig.tight_layout()
-            p = out / f"fig-{ctrl}-{load}g.png"
-            fig.savefig(p, dpi=110)
-            plt.close(fig)
-            paths.append(p)
-    return paths
+            out.append((f"fig-{ctrl}-{load}g", fig))
+    return out
