@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import textwrap
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -132,56 +133,198 @@ def _axis_values(values: list[Any]) -> tuple[list[float], list[str] | None]:
     return [float(labels.index(_fmt(v))) for v in values], labels
 
 
-def _plot_parameter(
-    path: Path, param: str, records: list[PointRecord], metrics: list[str], feasible: set[str]
-) -> None:
+# Readable names of the metrics and parameters a sweep usually plots; anything else gets its
+# dotted name in words with the unit its name ends in (the code's units-in-names convention).
+LABELS: dict[str, str] = {
+    "error_mm.true.mean": "mean true tip error (mm)",
+    "error_mm.true.max": "max true tip error (mm)",
+    "error_mm.true.rms": "RMS true tip error (mm)",
+    "error_mm.true.p95": "95th-percentile true tip error (mm)",
+    "error_mm.measured.mean": "mean measured tip error (mm)",
+    "error_mm.measured.max": "max measured tip error (mm)",
+    "smoothness.cmd_jerk_rms_mm_s3": "RMS commanded jerk (mm/s³)",
+    "violations.total": "hard-limit violations (count)",
+    "faults.count": "faults (count)",
+    "controller.gain_1_s": "controller gain (1/s)",
+    "controller.period_ms": "servo period (ms)",
+    "limits.accel_max_rad_s2": "max joint acceleration (rad/s²)",
+    "limits.speed_max_rad_s": "max joint speed (rad/s)",
+    "seed": "seed (–)",
+}
+
+# Name suffix → unit, longest first so ``_mm_s3`` is not read as ``_s3``.
+_UNITS: list[tuple[str, str]] = [
+    ("_mm_s3", "mm/s³"),
+    ("_mm_s2", "mm/s²"),
+    ("_mm_s", "mm/s"),
+    ("_rad_s2", "rad/s²"),
+    ("_rad_s", "rad/s"),
+    ("_1_s", "1/s"),
+    ("_rad", "rad"),
+    ("_deg", "°"),
+    ("_mm", "mm"),
+    ("_ms", "ms"),
+    ("_us", "µs"),
+    ("_hz", "Hz"),
+    ("_g", "g"),
+    ("_s", "s"),
+]
+
+
+def readable(name: str) -> str:
+    """An axis label with its unit for a dotted metric or parameter name."""
+    if name in LABELS:
+        return LABELS[name]
+    unit = ""
+    words: list[str] = []
+    for part in name.split("."):
+        for suffix, u in _UNITS:
+            if not unit and part.lower().endswith(suffix) and len(part) > len(suffix):
+                part, unit = part[: -len(suffix)], u
+                break
+        words.append(part.replace("_", " "))
+    if not unit and name.split(".")[-1] in ("count", "total"):
+        unit = "count"
+    return " ".join(words) + f" ({unit or '–'})"
+
+
+def _wrap(title: str, width: int = 55) -> str:
+    return "\n".join(textwrap.wrap(title, width))
+
+
+def log_parameters(meta: dict[str, Any]) -> set[str]:
+    """Parameters the sweep file spaces logarithmically (``log = true``)."""
+    spec = meta.get("spec") or {}
+    params = spec.get("parameters") or {}
+    return {k for k, v in params.items() if isinstance(v, dict) and v.get("log") is True}
+
+
+def conf_label(params: dict[str, Any], names: list[str]) -> str:
+    """A short label of a configuration's varied values, in the sweep's parameter order."""
+    return ", ".join(f"{_short(n)}={_fmt(params.get(n))}" for n in names)
+
+
+def _short(name: str) -> str:
+    """The last part of a dotted name without its unit suffix (``accel_max``), for labels
+    that sit beside a point."""
+    last = name.rsplit(".", 1)[-1]
+    for suffix, _ in _UNITS:
+        if last.lower().endswith(suffix) and len(last) > len(suffix):
+            return last[: -len(suffix)]
+    return last
+
+
+def parameter_figure(
+    param: str,
+    records: list[PointRecord],
+    metrics: list[str],
+    feasible: set[str],
+    params: list[str],
+    log_params: set[str],
+) -> Any:
+    """Each metric against ``param``, one point per run; coloured by the next varied
+    parameter (so each point names its configuration), crosses for infeasible runs, a log x
+    axis when the sweep spaced ``param`` logarithmically."""
+    from matplotlib import colormaps
     from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.colors import LogNorm, Normalize
     from matplotlib.figure import Figure
+    from matplotlib.ticker import NullFormatter
 
     ok = [r for r in records if r.ok and param in r.params]
     xs, labels = _axis_values([r.params[param] for r in ok])
-    fig = Figure(figsize=(6.0, 2.4 * len(metrics)), layout="constrained")
+    others = [p for p in params if p != param]
+    colour_by = others[0] if others else None
+    cvals: list[float] = []
+    clabels: list[str] | None = None
+    if colour_by is not None:
+        cvals, clabels = _axis_values([r.params.get(colour_by) for r in ok])
+    norm: Any = None
+    if colour_by is not None and clabels is None and cvals:
+        lo, hi = min(cvals), max(cvals)
+        if colour_by in log_params and lo > 0:
+            norm = LogNorm(lo, hi if hi > lo else lo * 10.0)
+        else:
+            norm = Normalize(lo, hi if hi > lo else lo + 1.0)
+    cmap = colormaps["viridis"]
+    fig = Figure(figsize=(6.5, 2.4 * len(metrics)), layout="constrained")
     FigureCanvasAgg(fig)
+    mappable: Any = None
     for i, m in enumerate(metrics):
         ax = fig.add_subplot(len(metrics), 1, i + 1)
-        for good, marker, color, label in (
-            (True, "o", "tab:blue", "feasible"),
-            (False, "x", "tab:red", "infeasible"),
-        ):
-            pts = [
-                (x, _num(r.metrics.get(m)))
-                for x, r in zip(xs, ok, strict=True)
+        for good, marker, label in ((True, "o", "feasible"), (False, "x", "infeasible")):
+            idx = [
+                k
+                for k, r in enumerate(ok)
                 if (r.id in feasible) == good and math.isfinite(_num(r.metrics.get(m)))
             ]
-            if pts:
-                ax.scatter(
-                    [p[0] for p in pts],
-                    [p[1] for p in pts],
-                    s=18,
+            if not idx:
+                continue
+            px = [xs[k] for k in idx]
+            py = [_num(ok[k].metrics.get(m)) for k in idx]
+            if colour_by is None:
+                ax.scatter(px, py, s=18, marker=marker, color="tab:blue", label=label)
+            elif clabels is not None:
+                # Categories: one colour each, named in the legend.
+                for j, cl in enumerate(clabels):
+                    sel = [n for n, k in enumerate(idx) if cvals[k] == j]
+                    if sel:
+                        ax.scatter(
+                            [px[n] for n in sel],
+                            [py[n] for n in sel],
+                            s=18,
+                            marker=marker,
+                            color=cmap(j / max(len(clabels) - 1, 1)),
+                            label=f"{_short(colour_by)}={cl}" + ("" if good else " (infeasible)"),
+                        )
+            else:
+                sc = ax.scatter(
+                    px,
+                    py,
+                    s=22,
                     marker=marker,
-                    color=color,
+                    c=[cvals[k] for k in idx],
+                    cmap=cmap,
+                    norm=norm,
                     label=label,
                 )
-        ax.set_ylabel(m, fontsize=8)
+                mappable = mappable or sc
+        ax.set_ylabel(_wrap(readable(m), 28), fontsize=8)
         if labels is not None:
             ax.set_xticks(range(len(labels)), labels)
-        ax.grid(alpha=0.3)
+        elif param in log_params:
+            ax.set_xscale("log")
+            # Ticks at the grid's own values: the default log ticks label the minor
+            # decades too and overlap.
+            ticks = sorted(set(xs))
+            ax.set_xticks(ticks, [_fmt(t) for t in ticks])
+            ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.grid(alpha=0.3, which="both")
         if i == 0:
             failed = sum(1 for r in records if not r.ok)
-            ax.set_title(f"metrics against {param}" + (f" ({failed} failed)" if failed else ""))
+            ax.set_title(
+                _wrap(
+                    f"metrics against {readable(param)}" + (f" ({failed} failed)" if failed else "")
+                ),
+                fontsize=9,
+            )
             if ax.get_legend_handles_labels()[0]:
                 ax.legend(fontsize=7)
-    fig.axes[-1].set_xlabel(param)
-    fig.savefig(path, dpi=90)
+    if mappable is not None and colour_by is not None:
+        fig.colorbar(mappable, ax=fig.axes, label=readable(colour_by), shrink=0.6)
+    fig.axes[len(metrics) - 1].set_xlabel(readable(param))
+    return fig
 
 
-def _plot_pareto(path: Path, confs: list[Configuration], a: str, b: str) -> None:
+def pareto_figure(confs: list[Configuration], a: str, b: str, params: list[str]) -> tuple[Any, int]:
+    """Objective ``a`` against ``b`` over the feasible configurations, each labelled with its
+    varied values, and the front over these two objectives; returns (figure, front size)."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
     feas = [c for c in confs if c.feasible]
     front = pareto_front(feas, [a, b])
-    fig = Figure(figsize=(6.0, 4.5), layout="constrained")
+    fig = Figure(figsize=(7.0, 5.0), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     ax.scatter(
@@ -191,33 +334,48 @@ def _plot_pareto(path: Path, confs: list[Configuration], a: str, b: str) -> None
         color="tab:gray",
         label="feasible configurations",
     )
+    for c in feas:
+        ax.annotate(
+            conf_label(c.params, params),
+            (c.values[a], c.values[b]),
+            xytext=(4, 3),
+            textcoords="offset points",
+            fontsize=6,
+        )
     front_sorted = sorted(front, key=lambda c: c.values[a])
     ax.plot(
         [c.values[a] for c in front_sorted],
         [c.values[b] for c in front_sorted],
         "o-",
         color="tab:orange",
-        label="Pareto front",
+        label=f"Pareto front over these two ({len(front)})",
     )
-    ax.set_xlabel(a)
-    ax.set_ylabel(b)
-    ax.set_title(f"{a} against {b}")
+    ax.set_xlabel(readable(a))
+    ax.set_ylabel(readable(b))
+    ax.set_title(_wrap(f"{readable(a)} against {readable(b)}"), fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=90)
+    return fig, len(front)
 
 
 def write_best(path: Path, conf: Configuration, name: str, objective: str) -> Path:
-    """The configuration's scenario (its lowest seed) as TOML, checked to read back equal."""
+    """The configuration's scenario (its lowest seed) as TOML, checked to read back equal.
+    The header states both the figures over every seed and that one run of this file
+    reproduces its own seed's point, not the mean."""
     raw = dict(conf.records[0].scenario)
     raw["name"] = f"{name}-best"
     first = [k for k in ("version", "name", "seed") if k in raw]
     data: dict[str, Any] = {k: raw[k] for k in first}
     data.update((k, v) for k, v in raw.items() if k not in first)
+    rec = conf.records[0]
+    seeds = sorted({r.seed for r in conf.records})
     header = (
         f"Best configuration of {name} for {objective} (contiq report).\n"
         f"Varied values: {json.dumps(conf.params, sort_keys=True)}\n"
-        + "\n".join(f"{o} = {_fmt(v)}" for o, v in conf.values.items())
+        f"Over seeds {', '.join(map(str, seeds))} (mean; max for .max metrics):\n"
+        + "\n".join(f"  {o} = {_fmt(v)}" for o, v in conf.values.items())
+        + f"\nThis file runs seed {rec.seed} only (point {rec.id}), which gave:\n"
+        + "\n".join(f"  {o} = {_fmt(rec.metrics.get(o))}" for o in conf.values)
         + f"\npoints: {', '.join(conf.ids)}"
     )
     text = tomlwrite.dumps(data, header)
@@ -292,21 +450,39 @@ def write_report(out_dir: str | Path) -> Path:
     lines.append("")
     if objectives[0] in best:
         bp = write_best(out / BEST_FILE, best[objectives[0]], name, objectives[0])
+        bc = best[objectives[0]]
+        seeds = sorted({r.seed for r in bc.records})
         lines += [
             f"## Best configuration for `{objectives[0]}`",
             "",
-            f"Written to `{bp.name}`; run it with `contiq run {bp}`.",
+            f"Written to `{bp.name}`; run it with `contiq run {bp}`. It runs seed "
+            f"{bc.records[0].seed} only (point `{bc.records[0].id}`: "
+            f"`{objectives[0]}` = {_fmt(bc.records[0].metrics.get(objectives[0]))}); the "
+            f"value above, {_fmt(bc.values[objectives[0]])}, is the "
+            f"{'max' if objectives[0].endswith('.max') else 'mean'} over seeds "
+            f"{', '.join(map(str, seeds))}.",
             "",
         ]
     lines += ["## Plots", ""]
+    logp = log_parameters(meta)
     for p in params:
         f = plots / f"vs_{_slug(p)}.png"
-        _plot_parameter(f, p, records, metrics, feasible_ids)
+        parameter_figure(p, records, metrics, feasible_ids, params, logp).savefig(f, dpi=90)
         lines.append(f"![metrics against {p}](plots/{f.name})")
     for o in objectives[1:]:
         f = plots / f"pareto_{_slug(objectives[0])}_vs_{_slug(o)}.png"
-        _plot_pareto(f, confs, objectives[0], o)
-        lines.append(f"![{objectives[0]} against {o}](plots/{f.name})")
+        fig, n2 = pareto_figure(confs, objectives[0], o, params)
+        fig.savefig(f, dpi=90)
+        lines += ["", f"![{objectives[0]} against {o}](plots/{f.name})", ""]
+        if n2 != len(front):
+            # The two fronts answer different questions; without this the plot looks as if
+            # it lost configurations.
+            lines.append(
+                f"This plot's front has {n2} configuration{'s' * (n2 != 1)}, the table's "
+                f"{len(front)}: the table's front is over all {len(objectives)} objectives, "
+                f"the plot's over `{objectives[0]}` and `{o}` only. A configuration beaten on "
+                "these two can still be on the full front by being better on another."
+            )
     lines += ["", "## Every point", ""]
     rows = []
     for r in records:
