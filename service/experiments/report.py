@@ -25,7 +25,7 @@ from typing import Any
 from service.experiments import tomlwrite
 from service.experiments.spec import DEFAULT_OBJECTIVES
 from service.experiments.store import PointRecord, ResultStore
-from service.experiments.tune import aggregate
+from service.experiments.tune import OPTUNA_FILE, aggregate, optuna_plots
 
 REPORT_FILE = "report.md"
 BEST_FILE = "best.toml"
@@ -483,6 +483,13 @@ def write_report(out_dir: str | Path) -> Path:
                 f"the plot's over `{objectives[0]}` and `{o}` only. A configuration beaten on "
                 "these two can still be on the full front by being better on another."
             )
+    if meta.get("kind") == "tune" and (out / OPTUNA_FILE).exists():
+        lines += ["", "## Optuna's plots", ""]
+        for op in optuna_plots(out, name, plots):
+            if op.path is None:
+                lines.append(f"- {op.title}: not drawn ({op.note}).")
+            else:
+                lines.append(f"![{op.title}](plots/{op.path.name})")
     lines += ["", "## Every point", ""]
     rows = []
     for r in records:

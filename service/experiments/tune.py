@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -175,6 +176,7 @@ def run_tune(
             f"the sweep file {objectives}: use another --out"
         )
     study.set_user_attr("objectives", objectives)
+    _name_metrics(study, objectives)
     for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING, TrialState.WAITING)):
         study.tell(t.number, state=TrialState.FAIL)  # left running by a killed search
     finished_states = (TrialState.COMPLETE, TrialState.FAIL, TrialState.PRUNED)
@@ -239,6 +241,116 @@ def run_tune(
             ex.close()
         store.close()
     return _outcome(study, out, trials)
+
+
+def _name_metrics(study: Any, objectives: list[str]) -> None:
+    """The objectives' names in the study itself, so Optuna's own tools (the dashboard, its
+    plots, ``trials_dataframe``) say ``error_mm.true.mean`` rather than ``values_0``."""
+    import warnings
+
+    import optuna
+
+    with warnings.catch_warnings():
+        # set_metric_names is marked experimental; the name is all we use of it.
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        study.set_metric_names(list(objectives))
+
+
+# Importances from fewer complete trials than this are noise, not a ranking.
+MIN_TRIALS_FOR_IMPORTANCE = 8
+
+
+def _objective(i: int) -> Callable[[Any], float]:
+    """Optuna's plots of one objective of a multi-objective study take it as a target."""
+
+    def target(trial: Any) -> float:
+        return float(trial.values[i])
+
+    return target
+
+
+@dataclass(frozen=True)
+class OptunaPlot:
+    """One of Optuna's plots for the tune report: its file, or why it was not drawn."""
+
+    title: str
+    path: Path | None
+    note: str = ""
+
+
+def optuna_plots(out_dir: Path, study_name: str, plots_dir: Path) -> list[OptunaPlot]:
+    """Optuna's optimisation history (one per objective), Pareto front (two or three
+    objectives, infeasible trials marked) and parameter importances (one per objective; at
+    least two varied parameters and ``MIN_TRIALS_FOR_IMPORTANCE`` complete trials), drawn
+    with ``optuna.visualization.matplotlib`` from the study in ``out_dir``."""
+    import warnings
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import optuna
+    from optuna.trial import TrialState
+
+    storage = f"sqlite:///{out_dir / OPTUNA_FILE}"
+    study = optuna.load_study(study_name=study_name, storage=storage)
+    names = list(study.metric_names or study.user_attrs.get("objectives") or [])
+    complete = study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))
+    varied = sorted({k for t in complete for k in t.distributions})
+    out: list[OptunaPlot] = []
+
+    def save(ax: Any, stem: str, title: str) -> None:
+        fig = ax.figure
+        fig.tight_layout()
+        path = plots_dir / f"{stem}.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        out.append(OptunaPlot(title, path))
+
+    if not complete:
+        return [OptunaPlot("Optuna plots", None, "no complete trial: nothing to plot")]
+    # Optuna's matplotlib plots switch the global style to ggplot: rc_context puts it back,
+    # so the report's own plots (and a caller's) keep theirs.
+    with warnings.catch_warnings(), matplotlib.rc_context():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        # PED-ANOVA ranks what drives a *low* target: every objective here is minimised.
+        warnings.filterwarnings("ignore", message="PedAnovaImportanceEvaluator computes")
+        vis = optuna.visualization.matplotlib
+        for i, name in enumerate(names):
+            ax = vis.plot_optimization_history(study, target=_objective(i), target_name=name)
+            save(ax, f"optuna_history_{i}", f"optimisation history of {name}")
+        if len(names) in (2, 3):
+            # Optuna reads the constraints run_tune set on each trial and greys the infeasible.
+            ax = vis.plot_pareto_front(study, target_names=names)
+            save(ax, "optuna_pareto", "Pareto front (Optuna; infeasible trials marked)")
+        else:
+            out.append(
+                OptunaPlot(
+                    "Pareto front", None, f"Optuna plots 2 or 3 objectives, not {len(names)}"
+                )
+            )
+        if len(varied) < 2:
+            out.append(
+                OptunaPlot(
+                    "parameter importances",
+                    None,
+                    f"needs at least 2 searched parameters, the study has {len(varied)}",
+                )
+            )
+        elif len(complete) < MIN_TRIALS_FOR_IMPORTANCE:
+            out.append(
+                OptunaPlot(
+                    "parameter importances",
+                    None,
+                    f"needs at least {MIN_TRIALS_FOR_IMPORTANCE} complete trials, "
+                    f"the study has {len(complete)}",
+                )
+            )
+        else:
+            for i, name in enumerate(names):
+                ax = vis.plot_param_importances(study, target=_objective(i), target_name=name)
+                save(ax, f"optuna_importance_{i}", f"parameter importances for {name}")
+    return out
 
 
 def _outcome(study: Any, out: Path, trials: int) -> TuneOutcome:
