@@ -241,7 +241,16 @@ def _executor(args: argparse.Namespace) -> Any:
 
     if args.executor == "dask" and not args.scheduler:
         raise ValueError("--executor dask needs --scheduler tcp://HOST:PORT")
-    return make_executor(args.executor, args.workers, args.scheduler)
+    on_cluster = args.dask not in (None, "local") or args.executor == "dask"
+    if on_cluster and args.workers != 1 and getattr(args, "trials", None) is None:
+        # An existing cluster runs a sweep's points on the workers it has (contiq tune still
+        # uses --workers: the trials asked for at a time).
+        print(
+            f"contiq: --workers {args.workers} ignored: the cluster's own workers run the "
+            "points (--dask local starts a cluster of --workers workers)",
+            file=sys.stderr,
+        )
+    return make_executor(args.executor, args.workers, args.scheduler, args.dask)
 
 
 def _resume_command(args: argparse.Namespace, out: Any) -> str:
@@ -251,8 +260,11 @@ def _resume_command(args: argparse.Namespace, out: Any) -> str:
     cmd = ["contiq", "sweep", args.sweep, "--resume", "--out", str(out)]
     if args.executor != "local":
         cmd += ["--executor", args.executor, "--scheduler", args.scheduler]
-    elif args.workers != 1:
-        cmd += ["--workers", str(args.workers)]
+    elif args.dask not in (None, "local"):
+        cmd += ["--dask", args.dask]
+    else:
+        cmd += ["--dask", "local"] if args.dask == "local" else []
+        cmd += ["--workers", str(args.workers)] if args.workers != 1 else []
     cmd += ["--retry-failed"] if args.retry_failed else []
     cmd += ["--no-report"] if args.no_report else []
     return shlex.join(cmd)
@@ -339,7 +351,12 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _add_executor_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=int, default=1, help="local worker processes")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="worker processes: the local pool's, or the cluster's with --dask local",
+    )
     p.add_argument("--out", default=None, help="results folder")
     p.add_argument(
         "--executor",
@@ -348,6 +365,13 @@ def _add_executor_args(p: argparse.ArgumentParser) -> None:
         help="local processes (default) or a Dask cluster (--scheduler)",
     )
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT", help="Dask scheduler")
+    p.add_argument(
+        "--dask",
+        default=None,
+        metavar="local|tcp://HOST:PORT",
+        help="run on Dask: 'local' starts a LocalCluster of --workers worker processes; "
+        "an address uses that running cluster (its own workers)",
+    )
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:

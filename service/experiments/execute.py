@@ -344,16 +344,36 @@ class LocalExecutor:
 
 
 class DaskExecutor:
-    """The same tasks on a Dask cluster: ``address`` of its scheduler (tcp://HOST:PORT), or an
-    existing ``client``. The workers need contiq installed (they import the run function)."""
+    """The same tasks on a Dask cluster: ``address`` of its scheduler (tcp://HOST:PORT), an
+    existing ``client``, or ``local_workers``: a ``dask.distributed.LocalCluster`` of that many
+    worker processes (one thread each: a run is CPU-bound Python, threads would share the GIL),
+    started here and shut down by ``close``. The workers need contiq installed (they import
+    the run function)."""
 
-    def __init__(self, address: str | None = None, client: Any = None) -> None:
-        from dask.distributed import Client
+    def __init__(
+        self, address: str | None = None, client: Any = None, local_workers: int | None = None
+    ) -> None:
+        from dask.distributed import Client, LocalCluster
 
-        if client is None and not address:
-            raise ValueError("the dask executor needs a scheduler address (tcp://HOST:PORT)")
+        if sum(x is not None for x in (address or None, client, local_workers)) != 1:
+            raise ValueError(
+                "the dask executor needs one of a scheduler address (tcp://HOST:PORT), "
+                "a client or a number of local workers"
+            )
         self._own = client is None
-        self.client = client if client is not None else Client(address)
+        self.cluster: Any = None
+        if local_workers is not None:
+            if local_workers < 1:
+                raise ValueError(f"--workers must be >= 1, got {local_workers}")
+            self.cluster = LocalCluster(
+                n_workers=local_workers,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+            )
+            self.client = Client(self.cluster)
+        else:
+            self.client = client if client is not None else Client(address)
 
     def run(self, tasks: Sequence[Task]) -> Iterator[PointRecord]:
         from dask.distributed import as_completed as dask_as_completed
@@ -376,9 +396,31 @@ class DaskExecutor:
     def close(self) -> None:
         if self._own:
             self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
+
+    def __enter__(self) -> DaskExecutor:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
-def make_executor(kind: str, workers: int = 1, scheduler: str | None = None) -> Executor:
+def make_executor(
+    kind: str, workers: int = 1, scheduler: str | None = None, dask: str | None = None
+) -> Executor:
+    """``dask``: ``"local"`` (a LocalCluster of ``workers`` processes) or a scheduler address,
+    instead of ``kind="dask"`` with ``scheduler``."""
+    if dask is not None:
+        if kind != "local" or scheduler:
+            raise ValueError("--dask replaces --executor dask --scheduler: give one of them")
+        if dask == "local":
+            return DaskExecutor(local_workers=workers)
+        if "://" not in dask:
+            raise ValueError(
+                f"--dask takes 'local' or a scheduler address tcp://HOST:PORT, got {dask!r}"
+            )
+        return DaskExecutor(dask)
     if kind == "local":
         return LocalExecutor(workers)
     if kind == "dask":
