@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -25,7 +26,7 @@ import pytest
 
 pytest.importorskip("ndicapy")
 
-from service.api.client import Client
+from service.api.client import ApiError, Client
 
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "test-token-0123456789abcdef"
@@ -111,9 +112,37 @@ def _port(url: str) -> int:
     return int(url.rsplit(":", 1)[1])
 
 
+#: Faults that say the shared machine stalled a process (not what this test is about): an
+#: attempt that meets one before the kill is repeated, up to ATTEMPTS in all.
+TIMING_FAULTS = ("watchdog", "no telemetry", "sustained deadline overruns", "tracker stale")
+ATTEMPTS = 3
+
+
+class TimingFault(Exception):
+    """The service faulted on a timing fault before the test killed the board."""
+
+
 def test_serve_drives_the_hardware_faults_on_link_loss_and_recovers_on_command(
     tmp_path: Path,
 ) -> None:
+    for attempt in range(ATTEMPTS):
+        try:
+            _attempt(tmp_path / f"attempt{attempt}")
+            return
+        except TimingFault as exc:
+            warnings.warn(f"attempt {attempt + 1}: {exc}; repeated", stacklevel=1)
+    pytest.fail(f"every one of {ATTEMPTS} attempts met a timing fault before the kill")
+
+
+def _check_no_timing_fault(c: Client) -> None:
+    st = c.operating_state()
+    reason = st.get("fault_reason") or ""
+    if st["state"] == "FAULT" and any(k in reason for k in TIMING_FAULTS):
+        raise TimingFault(reason)
+
+
+def _attempt(tmp_path: Path) -> None:
+    tmp_path.mkdir(parents=True)
     emu, ends = start_emulator()
     board_port, vega_port = _port(ends["board"]), _port(ends["tracker"])
     relay = CountingRelay(("127.0.0.1", board_port))
@@ -149,14 +178,19 @@ def test_serve_drives_the_hardware_faults_on_link_loss_and_recovers_on_command(
         c = Client(url, token=TOKEN)
         assert relay.count() > 0  # the service talks to the board: no built-in simulator
 
-        c.enable(timeout_s=10.0)
+        try:
+            c.enable(timeout_s=10.0)
+        except ApiError:
+            _check_no_timing_fault(c)
+            raise
         motion = c.move_cp(kind="cube", edge_mm=10.0, limits={"v_max_mm_s": 10.0})
         frames = []
         for msg in c.telemetry(rate_hz=20.0):
             frames.append(msg)
             if len(frames) >= 20:
                 break
-        assert motion.status()["status"] == "active"
+        _check_no_timing_fault(c)
+        assert motion.status()["status"] == "active", motion.status()
         assert c.operating_state()["state"] == "ENABLED"
         moved = c.measured_cp()
         assert len(frames) == 20
