@@ -93,6 +93,9 @@ class TelemetryParams:
     logger drains it; ``shape_rate_hz`` (Hz, loop-clock time) is the rate of the backbone
     shapes, which cost far more than a point; ``path_samples`` the number of points of the
     static target path; ``recording_name`` names the recording in the viewer.
+    ``wait_for_loop``: the logger does each send right after a ``submit`` (the servo loop's
+    idle window); off for a feeder with no loop to protect (``contiq watch``), where waiting
+    for the next frame would only add latency.
     """
 
     rrd_path: str | None = None
@@ -107,6 +110,7 @@ class TelemetryParams:
     path_samples: int = 1000
     recording_name: str = "contiq"
     application_id: str = "contiq"
+    wait_for_loop: bool = True
 
     def __post_init__(self) -> None:
         if self.rrd_path is not None and not self.rrd_path.strip():
@@ -574,8 +578,10 @@ class RerunTelemetry:
                 rr_mod.Scalars.columns(scalars=solve[solved]),
             )
         period_us = np.full(2, float("nan"))
-        if n >= 2:
-            period_us[:] = np.median(np.diff(t)) * 1e6
+        # Per cycle, not per record: `contiq watch` sees one record per frame, many cycles apart.
+        dc = np.diff(cyc)
+        if (dc > 0).any():
+            period_us[:] = np.median(np.diff(t)[dc > 0] / dc[dc > 0]) * 1e6
         if math.isfinite(period_us[0]):
             self._send(
                 E_LOOP_PERIOD,
@@ -621,7 +627,11 @@ class RerunTelemetry:
     def _await_window(self) -> None:
         """Wait (≤ 20 ms) for the control thread to finish its cycle, unless it has stopped
         submitting (a run that ended, a drain) or the logger is closing."""
-        if self._stop.is_set() or time.monotonic() - self._last_submit_wall > 0.05:
+        if (
+            not self.params.wait_for_loop
+            or self._stop.is_set()
+            or time.monotonic() - self._last_submit_wall > 0.05
+        ):
             return
         self._window.wait(0.02)
         self._window.clear()

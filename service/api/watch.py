@@ -2,6 +2,13 @@
 
 Client side on purpose: the viewer subscribes to the telemetry WebSocket at a rate it
 chooses, so drawing never costs the servo loop anything.
+
+One schema: every frame received is turned back into the loop's
+:class:`~service.control.loop.CycleRecord` and handed to the same
+:class:`~service.telemetry.RerunTelemetry` sink that ``contiq run --rrd/--spawn/--serve``
+uses, so the entity paths, timelines (``sim_time``, ``cycle``), application id, colours and
+blueprint are those of docs/telemetry.md by construction, not by a second copy that could
+drift.
 """
 
 from __future__ import annotations
@@ -11,64 +18,78 @@ from typing import Any
 
 import numpy as np
 
+from kinematics import ManipulatorParams
 from service.api.client import Client
+from service.control.loop import CycleRecord
+from service.control.state import OperatingState
 
 #: The spawned viewer's port (Rerun's default).
 VIEWER_PORT = 9876
 
-#: Colours (RGB) of the drawn points.
-COLOURS = {
-    "target": (255, 200, 0),
-    "setpoint": (0, 160, 255),
-    "estimate": (0, 220, 120),
-    "tracker": (255, 60, 60),
-    "true": (255, 255, 255),
-}
+
+def _vec(v: Any) -> np.ndarray:
+    return np.asarray(v, dtype=float)
 
 
-def log_frame(rr: Any, msg: dict[str, Any]) -> None:
-    """One telemetry frame into the current Rerun recording (mm, loop time in s)."""
-    rr.set_time("loop", duration=float(msg["t_s"]))
-    points = {
-        "target": msg["goal_mm"],
-        "setpoint": msg["p_d_mm"],
-        "estimate": msg["p_fb_mm"],
-        "tracker": msg["p_meas_mm"],
-        "true": msg["p_true_mm"],
-    }
-    for name, p in points.items():
-        if p is not None:
-            rr.log(f"world/tip/{name}", rr.Points3D([p], colors=[COLOURS[name]], radii=0.6))
-    if msg.get("backbone_mm"):
-        rr.log("world/backbone", rr.LineStrips3D([msg["backbone_mm"]], radii=0.4))
-    err = np.linalg.norm(np.asarray(msg["p_d_mm"]) - np.asarray(msg["p_fb_mm"]))
-    rr.log("plots/tracking_error_mm", rr.Scalars([float(err)]))
-    rr.log("plots/compute_us", rr.Scalars([float(msg["compute_us"])]))
-    rr.log("status", rr.TextLog(f"{msg['state']} {msg['mode']} {msg['qp_status']}"))
+def record_from_frame(msg: dict[str, Any]) -> CycleRecord:
+    """The loop's record of the cycle a telemetry frame (``service.api.server``'s
+    ``telemetry_message``) was taken from."""
+    return CycleRecord(
+        cycle=int(msg["cycle"]),
+        t_s=float(msg["t_s"]),
+        state=OperatingState(msg["state"]),
+        p_d_mm=_vec(msg["p_d_mm"]),
+        v_d_mm_s=_vec(msg["v_d_mm_s"]),
+        p_model_mm=_vec(msg["p_model_mm"]),
+        p_fb_mm=_vec(msg["p_fb_mm"]),
+        p_meas_mm=None if msg["p_meas_mm"] is None else _vec(msg["p_meas_mm"]),
+        tracker_frame=int(msg["tracker_frame"]),
+        chi=_vec(msg["chi"]),
+        chi_dot=_vec(msg["chi_dot"]),
+        motors=_vec(msg["motors"]),
+        qp_status=str(msg["qp_status"]),
+        active=tuple(msg["active"]),
+        governor_alpha=float(msg["governor_alpha"]),
+        governor_limit=msg["governor_limit"],
+        solve_us=float(msg["solve_us"]),
+        compute_us=float(msg["compute_us"]),
+        overrun=bool(msg["overrun"]),
+        hold_reason=msg["hold_reason"],
+    )
 
 
 def watch(
-    url: str, *, rate_hz: float = 30.0, rrd: str | None = None, seconds: float | None = None
+    url: str,
+    *,
+    rate_hz: float = 30.0,
+    rrd: str | None = None,
+    seconds: float | None = None,
+    manipulator: ManipulatorParams | None = None,
 ) -> int:
-    import rerun as rr
+    """Stream the service at ``url`` into a spawned viewer (or into ``rrd``) until
+    interrupted or for ``seconds``. ``manipulator`` is the geometry the strokes and the
+    model backbone are computed with (the API does not send it; default: the default one)."""
+    from service.telemetry import RerunTelemetry, TelemetryParams
 
-    from service.telemetry import VIEWER_BIND, spawn_viewer
-
-    rr.init("contiq_serve")
-    if rrd is not None:
-        rr.save(rrd)
-    else:
-        # Not rr.init(spawn=True): that viewer is looked for on PATH and listens on 0.0.0.0.
-        spawn_viewer(VIEWER_PORT)
-        rr.connect_grpc(f"rerun+http://{VIEWER_BIND}:{VIEWER_PORT}/proxy")
+    params = TelemetryParams(
+        rrd_path=rrd,
+        spawn=rrd is None,
+        spawn_port=VIEWER_PORT,
+        recording_name=f"contiq watch {url}",
+        wait_for_loop=False,
+    )
     t_end = None if seconds is None else time.monotonic() + seconds
-    with Client(url) as client:
-        try:
-            for msg in client.telemetry(rate_hz, shape=True):
-                log_frame(rr, msg)
-                if t_end is not None and time.monotonic() >= t_end:
-                    break
-        except KeyboardInterrupt:
-            pass
-    rr.disconnect()
+    with RerunTelemetry(params, manipulator or ManipulatorParams()) as tel:
+        with Client(url) as client:
+            try:
+                # shape=False: the sink draws the model backbone from χ itself.
+                for msg in client.telemetry(rate_hz, shape=False):
+                    rec = record_from_frame(msg)
+                    tel.submit(rec)
+                    if msg.get("p_true_mm") is not None:
+                        tel.submit_truth(rec, msg["p_true_mm"])
+                    if t_end is not None and time.monotonic() >= t_end:
+                        break
+            except KeyboardInterrupt:
+                pass
     return 0

@@ -69,18 +69,24 @@ def test_run_spawn_and_watch_start_the_viewer_that_way(
 
     def fake_spawn_viewer(p: int) -> None:
         ports.append(p)
-        if p == port:
+        if p == port and ports.count(p) == 1:  # like spawn_viewer: one viewer per port
             stand_in.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=port))
 
     monkeypatch.setattr(tm, "spawn_viewer", fake_spawn_viewer)
+    connected: list[str] = []
+    real_sink = rr.GrpcSink
+
+    def grpc_sink(url: str, **kw: Any) -> Any:
+        connected.append(url)
+        return real_sink(url, **kw)
+
+    monkeypatch.setattr(rr, "GrpcSink", grpc_sink)
     # contiq run --spawn: the telemetry sink.
     params = tm.TelemetryParams(rrd_path=str(tmp_path / "r.rrd"), spawn=True, spawn_port=port)
     with tm.RerunTelemetry(params, kinematics.ManipulatorParams()):
         pass
-    stand_in.disconnect()
-    # contiq watch: a service that sends nothing, a viewer that is not really there.
-    connected: list[str] = []
-    monkeypatch.setattr(rr, "connect_grpc", lambda url, **kw: connected.append(url))
+    # contiq watch: a service that sends nothing; its viewer is the same stand-in.
+    monkeypatch.setattr(watch_mod, "VIEWER_PORT", port)
 
     class NoFrames:
         def __init__(self, url: str) -> None: ...
@@ -93,5 +99,6 @@ def test_run_spawn_and_watch_start_the_viewer_that_way(
 
     monkeypatch.setattr(watch_mod, "Client", NoFrames)
     assert watch_mod.watch("http://127.0.0.1:1") == 0
-    assert ports == [port, watch_mod.VIEWER_PORT]
-    assert connected == [f"rerun+http://127.0.0.1:{watch_mod.VIEWER_PORT}/proxy"]
+    stand_in.disconnect()
+    assert ports == [port, port]
+    assert connected == [f"rerun+http://127.0.0.1:{port}/proxy"] * 2
