@@ -57,9 +57,13 @@ E_TIP_FEEDBACK = "world/tip/feedback"
 E_BACKBONE_MODEL = "world/backbone/model"
 E_BACKBONE_TRUE = "world/backbone/true"
 E_BASE_MARKER = "world/base_marker"
-E_PSI = "config/psi"
-E_CHI = "config/chi"
-E_MOTORS = "motors/setpoint"
+# One unit per entity (and per plot): the configuration's angles apart from the feed d, the
+# rotation motor apart from the linear ones.
+E_PSI = "config/psi_rad"
+E_CHI = "config/chi_rad"
+E_FEED = "config/feed_mm"
+E_MOTOR_ROT = "motors/rotation_rad"
+E_MOTOR_LIN = "motors/linear_mm"
 E_STROKE_SEG = ("strokes/seg1", "strokes/seg2")
 E_STROKE_LIMIT = ("strokes/seg1_limit", "strokes/seg2_limit")
 E_STROKE_USE = "strokes/utilisation"
@@ -80,6 +84,9 @@ TIMELINE_CYCLE = "cycle"
 TIMELINE_FRAME = "tracker_frame"
 
 _N_SEG1_RODS = 4
+# Columns of Ψ and χ (kinematics.PSI_NAMES, CHI_NAMES) that are angles (rad); column 1 is d (mm).
+_ANGLE_COLS = [0, 2, 3, 4, 5]
+_FEED_COL = 1
 
 
 @dataclass(frozen=True)
@@ -163,27 +170,44 @@ def _time_columns(rr_mod: Any, t_s: Array, cycle: NDArray[np.int64]) -> list[Any
 
 
 def default_blueprint() -> Any:
-    """The default layout: the manipulator in 3D beside the error, the strokes against their
-    limits and the timing, with the event log below the 3D view."""
+    """The default layout: the manipulator in 3D above the event and QP status logs, beside
+    the tip error, a tab group of the configuration, strokes, motors and QP, and the timing.
+    One unit per plot, named in its title (several entities share a subtree but not a unit,
+    hence the ``contents`` filters)."""
     import rerun.blueprint as rrb
+
+    def plot(name: str, *entities: str) -> Any:
+        return rrb.TimeSeriesView(origin="/", contents=[f"+ /{e}" for e in entities], name=name)
 
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial3DView(origin="/world", name="manipulator and paths (mm)"),
-                rrb.TextLogView(origin="/events", name="state changes and faults"),
-                row_shares=[4, 1],
+                rrb.Horizontal(
+                    rrb.TextLogView(origin=f"/{E_EVENTS}", name="state changes and faults"),
+                    rrb.TextLogView(origin=f"/{E_QP_STATUS}", name="QP status changes"),
+                ),
+                row_shares=[3, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/error", name="tip error (mm)"),
+                plot("tip error (mm)", E_ERROR_TRUE, E_ERROR_MEASURED, E_ERROR_FEEDBACK),
                 rrb.Tabs(
-                    rrb.TimeSeriesView(origin="/strokes", name="backbone strokes vs limits (mm)"),
-                    rrb.TimeSeriesView(origin="/config", name="configuration Ψ, χ"),
-                    rrb.TimeSeriesView(origin="/motors", name="motor setpoints"),
-                    rrb.TimeSeriesView(origin="/qp", name="QP active rows, governor"),
+                    plot("backbone strokes vs limits (mm)", *E_STROKE_SEG, *E_STROKE_LIMIT),
+                    plot("stroke utilisation |q|/limit (ratio)", E_STROKE_USE),
+                    plot("Ψ/χ angles (rad)", E_PSI, E_CHI),
+                    plot("feed d (mm)", E_FEED),
+                    plot("motor setpoints: feed, sliders (mm)", E_MOTOR_LIN),
+                    plot("motor setpoint: rotation (rad)", E_MOTOR_ROT),
+                    plot("QP active rows (count)", E_QP_ACTIVE),
+                    plot("limit governor α (ratio)", E_QP_ALPHA),
                 ),
-                rrb.TimeSeriesView(origin="/timing", name="QP solve and loop compute (µs)"),
-                rrb.TextLogView(origin="/qp/status", name="QP status changes"),
+                plot(
+                    "timing: QP solve, loop compute, period (µs)",
+                    E_QP_SOLVE,
+                    E_LOOP_COMPUTE,
+                    E_LOOP_PERIOD,
+                ),
+                plot("overruns (count)", E_OVERRUNS),
                 row_shares=[3, 3, 3, 1],
             ),
             column_shares=[3, 2],
@@ -272,6 +296,9 @@ class RerunTelemetry:
         self._stroke_max = np.array([smax[0]] * _N_SEG1_RODS + [smax[1]] * 16, dtype=float)
         self._A = self._A[: self._stroke_max.size]
         self._shape_period_s = 1.0 / params.shape_rate_hz
+        from drivers.interfaces import MOTOR_UNITS
+
+        self._motor_rad = np.array([u == "rad" for u in MOTOR_UNITS])
 
         self._records: deque[CycleRecord] = deque()
         self._truth: deque[_Truth] = deque()
@@ -348,17 +375,24 @@ class RerunTelemetry:
             rr_mod.SeriesLines(names=["seg1 max |q|/limit", "seg2 max |q|/limit"]),
             static=True,
         )
-        rec.log(E_PSI, rr_mod.SeriesLines(names=list(kinematics.PSI_NAMES)), static=True)
-        rec.log(E_CHI, rr_mod.SeriesLines(names=list(kinematics.CHI_NAMES)), static=True)
+        # Ψ and χ share φ: the prefix tells the two series apart in the one angle plot.
+        for ent, names, tag in (
+            (E_PSI, kinematics.PSI_NAMES, "Ψ"),
+            (E_CHI, kinematics.CHI_NAMES, "χ"),
+        ):
+            rec.log(
+                ent,
+                rr_mod.SeriesLines(names=[f"{tag} {names[i]}" for i in _ANGLE_COLS]),
+                static=True,
+            )
+        rec.log(E_FEED, rr_mod.SeriesLines(names=["d_mm"], colors=[[40, 160, 160]]), static=True)
         from drivers.interfaces import MOTOR_NAMES, MOTOR_UNITS
 
-        rec.log(
-            E_MOTORS,
-            rr_mod.SeriesLines(
-                names=[f"{n} ({u})" for n, u in zip(MOTOR_NAMES, MOTOR_UNITS, strict=True)]
-            ),
-            static=True,
-        )
+        for ent, unit in ((E_MOTOR_ROT, "rad"), (E_MOTOR_LIN, "mm")):
+            motor_names = [
+                f"{n} ({u})" for n, u in zip(MOTOR_NAMES, MOTOR_UNITS, strict=True) if u == unit
+            ]
+            rec.log(ent, rr_mod.SeriesLines(names=motor_names), static=True)
         for ent, name, color in (
             (E_ERROR_TRUE, "true |p - p_d|", [40, 160, 40]),
             (E_ERROR_MEASURED, "measured |p_meas - p_d|", [40, 90, 220]),
@@ -544,9 +578,13 @@ class RerunTelemetry:
             idx,
             rr_mod.Scalars.columns(scalars=np.linalg.norm(p_fb - p_d, axis=1)),
         )
-        self._send(E_CHI, idx, rr_mod.Scalars.columns(scalars=chi))
-        self._send(E_PSI, idx, rr_mod.Scalars.columns(scalars=kinematics.chi_to_psi(chi)))
-        self._send(E_MOTORS, idx, rr_mod.Scalars.columns(scalars=motors))
+        psi = kinematics.chi_to_psi(chi)
+        self._send(E_CHI, idx, rr_mod.Scalars.columns(scalars=chi[:, _ANGLE_COLS]))
+        self._send(E_PSI, idx, rr_mod.Scalars.columns(scalars=psi[:, _ANGLE_COLS]))
+        self._send(E_FEED, idx, rr_mod.Scalars.columns(scalars=chi[:, _FEED_COL]))
+        rot = self._motor_rad
+        self._send(E_MOTOR_ROT, idx, rr_mod.Scalars.columns(scalars=motors[:, rot]))
+        self._send(E_MOTOR_LIN, idx, rr_mod.Scalars.columns(scalars=motors[:, ~rot]))
         q = chi @ self._A.T
         smax = self.manipulator.stroke_max_mm
         use = np.abs(q) / self._stroke_max

@@ -117,7 +117,9 @@ def test_every_entity_is_there_with_its_archetype(recorded: dict[str, Any]) -> N
         tm.E_BACKBONE_TRUE: "LineStrips3D:strips",
         tm.E_PSI: "Scalars:scalars",
         tm.E_CHI: "Scalars:scalars",
-        tm.E_MOTORS: "Scalars:scalars",
+        tm.E_FEED: "Scalars:scalars",
+        tm.E_MOTOR_ROT: "Scalars:scalars",
+        tm.E_MOTOR_LIN: "Scalars:scalars",
         tm.E_STROKE_SEG[0]: "Scalars:scalars",
         tm.E_STROKE_SEG[1]: "Scalars:scalars",
         tm.E_STROKE_LIMIT[0]: "Scalars:scalars",
@@ -183,7 +185,11 @@ def test_values_are_what_the_loop_decided(recorded: dict[str, Any]) -> None:
     np.testing.assert_allclose(q, np.array([A[4:20] @ r.chi for r in recs]), atol=1e-9)
     assert np.max(np.abs(q)) > 1e-3  # the line bends segment 2: a flat zero would pass vacuously
     psi = np.array(_sorted_by_cycle(ch[tm.E_PSI], "Scalars:scalars"))
-    np.testing.assert_allclose(psi, kinematics.chi_to_psi(np.array([r.chi for r in recs])))
+    angles = [0, 2, 3, 4, 5]  # d (mm) is config/feed_mm
+    chi = np.array([r.chi for r in recs])
+    np.testing.assert_allclose(psi, kinematics.chi_to_psi(chi)[:, angles])
+    feed = np.array(_sorted_by_cycle(ch[tm.E_FEED], "Scalars:scalars"))
+    np.testing.assert_allclose(feed[:, 0], chi[:, 1])
     meas = [r for r in recs if r.p_meas_mm is not None]
     frames = _column(ch[tm.E_TIP_MEASURED], tm.TIMELINE_FRAME)
     assert sorted(frames) == [r.tracker_frame for r in meas]
