@@ -169,7 +169,41 @@ def _time_columns(rr_mod: Any, t_s: Array, cycle: NDArray[np.int64]) -> list[Any
     ]
 
 
-def default_blueprint() -> Any:
+#: Half the angle (rad) the framed points fill as seen from the eye: 20° fits the viewer's
+#: vertical field of view with room to spare (a 3D view is wider than tall).
+FRAME_HALF_ANGLE_RAD = math.radians(20.0)
+#: Where the eye looks from, relative to the framed points: front-right and above, so the
+#: feed axis (z, up) and both bending planes are seen at once.
+EYE_DIRECTION = (1.0, -1.2, 0.7)
+
+
+class Eye(NamedTuple):
+    """A 3D view's camera: ``position_mm`` and ``look_target_mm`` in the base frame."""
+
+    position_mm: Array
+    look_target_mm: Array
+
+
+def frame_points(points_mm: ArrayLike, margin: float = 0.15, min_radius_mm: float = 5.0) -> Eye:
+    """An eye that sees every point of ``points_mm`` (N, 3): the bounding box's sphere,
+    ``margin`` larger (the tip strays from the target), fills ``FRAME_HALF_ANGLE_RAD``."""
+    pts = np.asarray(points_mm, dtype=float).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if pts.size == 0:
+        pts = np.zeros((1, 3))
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre = (lo + hi) / 2.0
+    radius = max(float(np.linalg.norm(hi - lo)) / 2.0 * (1.0 + margin), min_radius_mm)
+    direction = np.asarray(EYE_DIRECTION) / np.linalg.norm(EYE_DIRECTION)
+    return Eye(centre + radius / math.sin(FRAME_HALF_ANGLE_RAD) * direction, centre)
+
+
+def rest_eye(manipulator: ManipulatorParams) -> Eye:
+    """The framing before a reference is known: the straight manipulator, base to tip."""
+    return frame_points(kinematics.backbone_points_chi(manipulator, np.zeros(6)))
+
+
+def default_blueprint(eye: Eye | None = None) -> Any:
     """The default layout: the manipulator in 3D above the event and QP status logs, beside
     the tip error, a tab group of the configuration, strokes, motors and QP, and the timing.
     One unit per plot, named in its title (several entities share a subtree but not a unit,
@@ -182,7 +216,17 @@ def default_blueprint() -> Any:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin="/world", name="manipulator and paths (mm)"),
+                rrb.Spatial3DView(
+                    origin="/world",
+                    name="manipulator and paths (mm)",
+                    eye_controls=None
+                    if eye is None
+                    else rrb.EyeControls3D(
+                        position=eye.position_mm.tolist(),
+                        look_target=eye.look_target_mm.tolist(),
+                        eye_up=[0.0, 0.0, 1.0],
+                    ),
+                ),
                 rrb.Horizontal(
                     rrb.TextLogView(origin=f"/{E_EVENTS}", name="state changes and faults"),
                     rrb.TextLogView(origin=f"/{E_QP_STATUS}", name="QP status changes"),
@@ -347,7 +391,7 @@ class RerunTelemetry:
             server = rr_mod.GrpcServerSink(bind_ip=p.serve_host, port=p.serve_port)
             self.serve_uri = server.uri
             sinks.append(server)
-        self.rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+        self.rec.set_sinks(*sinks, default_blueprint=default_blueprint(rest_eye(self.manipulator)))
 
     def _log_static(self) -> None:
         rr_mod = self._rr
@@ -457,6 +501,8 @@ class RerunTelemetry:
             self._rr.LineStrips3D([pts], colors=[[40, 200, 40]], radii=[0.3]),
             static=True,
         )
+        # Reframe the 3D view on the path (the tip works there), replacing the rest framing.
+        self.rec.send_blueprint(default_blueprint(frame_points(pts)))
 
     # --- the hot path (the control thread) ----------------------------------------------------
 

@@ -134,3 +134,59 @@ def test_angles_and_feed_are_split_by_unit(tmp_path: Path) -> None:
     assert all(n.endswith("_rad") for n in names[tm.E_PSI] + names[tm.E_CHI])
     assert all(n.endswith("(mm)") for n in names[tm.E_MOTOR_LIN])
     assert names[tm.E_MOTOR_ROT] == ["rotation (rad)"]
+
+
+def _angles_deg(eye: tm.Eye, pts: np.ndarray) -> np.ndarray:
+    """The angle between the line of sight and each point, seen from the eye (deg)."""
+    axis = eye.look_target_mm - eye.position_mm
+    rays = pts - eye.position_mm
+    cos = rays @ axis / (np.linalg.norm(rays, axis=1) * np.linalg.norm(axis))
+    return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+
+def test_the_eye_frames_every_point_with_a_margin() -> None:
+    rng = np.random.default_rng(3)
+    cube = rng.uniform([-10.0, -10.0, 140.0], [10.0, 10.0, 160.0], size=(500, 3))
+    eye = tm.frame_points(cube)
+    ang = _angles_deg(eye, cube)
+    # Within the 20° half-angle, and the framing is tight (not the whole workspace).
+    assert ang.max() < 20.0 / 1.15 + 0.5 and ang.max() > 8.0
+    np.testing.assert_allclose(eye.look_target_mm, (cube.min(0) + cube.max(0)) / 2)
+    assert eye.position_mm[2] > eye.look_target_mm[2]  # from above: the cube's top is seen
+    rest = kinematics.backbone_points_chi(kinematics.ManipulatorParams(), np.zeros(6))
+    assert _angles_deg(tm.rest_eye(kinematics.ManipulatorParams()), rest).max() < 20.0
+    one = tm.frame_points([[1.0, 2.0, 3.0]])  # a single point still gets a finite eye
+    assert np.all(np.isfinite(one.position_mm)) and not np.allclose(one.position_mm, [1, 2, 3])
+
+
+def _eyes(path: Path) -> list[tuple[list[float], list[float]]]:
+    reader = RrdReader(path)
+    out = []
+    for bp in reader.blueprints():
+        for ch in reader.stream(store=bp):
+            rb = ch.to_record_batch()
+            if "EyeControls3D:position" in rb.schema.names:
+                pos = rb.column("EyeControls3D:position").to_pylist()[0][0]
+                target = rb.column("EyeControls3D:look_target").to_pylist()[0][0]
+                out.append((pos, target))
+    return out
+
+
+def test_the_recording_reframes_the_3d_view_on_the_reference(tmp_path: Path) -> None:
+    import trajectories
+
+    path = tmp_path / "r.rrd"
+    P = kinematics.ManipulatorParams()
+    ref = trajectories.line_trajectory(np.array([0.0, 0.0, 140.0]), np.array([10.0, 0, 150.0]))
+    with tm.RerunTelemetry(tm.TelemetryParams(rrd_path=str(path), path_samples=50), P) as tel:
+        tel.log_reference(ref)
+    eyes = _eyes(path)
+    rest = tm.rest_eye(P)
+    on_path = tm.frame_points([ref.sample(t)[0] for t in np.linspace(0, ref.duration_s, 50)])
+    want = sorted((e.position_mm.tolist(), e.look_target_mm.tolist()) for e in (rest, on_path))
+    got = sorted(eyes)
+    assert len(got) == 2
+    for (gp, gt), (wp, wt) in zip(got, want, strict=True):
+        np.testing.assert_allclose(gp, wp, atol=1e-3)
+        np.testing.assert_allclose(gt, wt, atol=1e-3)
+    np.testing.assert_allclose(on_path.look_target_mm, [5.0, 0.0, 145.0], atol=1e-6)

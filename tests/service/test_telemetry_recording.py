@@ -150,7 +150,8 @@ def test_every_entity_is_there_with_its_archetype(recorded: dict[str, Any]) -> N
     for entity, column in statics.items():
         names = [n for c in ch[entity + "#static"] for n in c.to_record_batch().schema.names]
         assert column in names, (entity, column)
-    assert len(RrdReader(recorded["path"]).blueprints()) == 1
+    # The default layout framed on the straight manipulator, then reframed on the path.
+    assert len(RrdReader(recorded["path"]).blueprints()) == 2
 
 
 def test_row_counts_follow_cycles_frames_and_the_shape_rate(recorded: dict[str, Any]) -> None:

@@ -145,12 +145,14 @@ def test_watch_logs_the_same_values(both: dict[str, Any]) -> None:
 
 def test_watch_has_the_sinks_application_id_and_blueprint(both: dict[str, Any]) -> None:
     for key in ("run", "watch"):
-        recs = both[key]["recordings"]
-        assert len(recs) == 1 and len(both[key]["blueprints"]) == 1
+        assert len(both[key]["recordings"]) == 1
     r, w = both["run"]["recordings"][0], both["watch"]["recordings"][0]
     assert str(r.application_id) == str(w.application_id) == "contiq"
-    b_run, b_watch = both["run"]["blueprints"][0], both["watch"]["blueprints"][0]
-    assert str(b_run.application_id) == str(b_watch.application_id) == "contiq"
+    # The run's second blueprint is the same layout reframed on its reference (which a watch
+    # does not know: it keeps the first, framed on the straight manipulator).
+    assert len(both["run"]["blueprints"]) == 2 and len(both["watch"]["blueprints"]) == 1
+    ids = {str(b.application_id) for key in ("run", "watch") for b in both[key]["blueprints"]}
+    assert ids == {"contiq"}
 
 
 def test_sampled_frames_keep_the_cycle_and_the_period(tmp_path: Path) -> None:
