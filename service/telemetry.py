@@ -57,6 +57,8 @@ E_TIP_FEEDBACK = "world/tip/feedback"
 E_BACKBONE_MODEL = "world/backbone/model"
 E_BACKBONE_TRUE = "world/backbone/true"
 E_BASE_MARKER = "world/base_marker"
+E_TRAIL_TRUE = "world/trail/true"
+E_TRAIL_MEASURED = "world/trail/measured"
 # One unit per entity (and per plot): the configuration's angles apart from the feed d, the
 # rotation motor apart from the linear ones.
 E_PSI = "config/psi_rad"
@@ -100,6 +102,7 @@ class TelemetryParams:
     logger drains it; ``shape_rate_hz`` (Hz, loop-clock time) is the rate of the backbone
     shapes, which cost far more than a point; ``path_samples`` the number of points of the
     static target path; ``recording_name`` names the recording in the viewer.
+    ``trail_s`` (s, loop-clock time) is how far back the tip trails reach.
     ``wait_for_loop``: the logger does each send right after a ``submit`` (the servo loop's
     idle window); off for a feeder with no loop to protect (``contiq watch``), where waiting
     for the next frame would only add latency.
@@ -118,6 +121,7 @@ class TelemetryParams:
     recording_name: str = "contiq"
     application_id: str = "contiq"
     wait_for_loop: bool = True
+    trail_s: float = 5.0
 
     def __post_init__(self) -> None:
         if self.rrd_path is not None and not self.rrd_path.strip():
@@ -137,6 +141,8 @@ class TelemetryParams:
             raise ValueError(
                 f"telemetry.shape_rate_hz must be in (0, 1000] Hz, got {self.shape_rate_hz!r}"
             )
+        if not (math.isfinite(self.trail_s) and 0.0 < self.trail_s <= 600.0):
+            raise ValueError(f"telemetry.trail_s must be in (0, 600] s, got {self.trail_s!r}")
         if self.path_samples < 2:
             raise ValueError(f"telemetry.path_samples must be >= 2, got {self.path_samples!r}")
 
@@ -160,6 +166,40 @@ class _Event:
     cycle: int
     level: str
     text: str
+
+
+class _Trail:
+    """The last ``window_s`` of a tip's path (loop-clock time), for a line strip logged at the
+    shape rate. Points closer than ``window_s / max_points`` in time are skipped, so a strip
+    holds at most about ``max_points`` points however fast the tip is sampled. Logger thread
+    only."""
+
+    def __init__(self, window_s: float, period_s: float, max_points: int = 500) -> None:
+        self.window_s = window_s
+        self.period_s = period_s
+        self.spacing_s = window_s / max_points
+        self._t: deque[float] = deque()
+        self._p: deque[Array] = deque()
+        self._next_due_s = -math.inf
+
+    def add(self, t: Array, p: Array) -> list[tuple[int, Array]]:
+        """Append the samples (``t`` s, ``p`` (N, 3) mm); return (row, strip) for every row at
+        which a strip is due (the first sample, then one per ``period_s``)."""
+        out: list[tuple[int, Array]] = []
+        for i in range(len(t)):
+            ti = float(t[i])
+            if not self._t or ti - self._t[-1] >= self.spacing_s:
+                self._t.append(ti)
+                self._p.append(p[i])
+            while self._t and self._t[0] < ti - self.window_s:
+                self._t.popleft()
+                self._p.popleft()
+            if ti >= self._next_due_s:
+                self._next_due_s = ti + self.period_s
+                # The strip ends at this very sample, even when it was skipped as too close.
+                strip = np.array([*self._p, p[i]]) if self._t[-1] != ti else np.array(self._p)
+                out.append((i, strip))
+        return out
 
 
 def _time_columns(rr_mod: Any, t_s: Array, cycle: NDArray[np.int64]) -> list[Any]:
@@ -344,6 +384,8 @@ class RerunTelemetry:
 
         self._motor_rad = np.array([u == "rad" for u in MOTOR_UNITS])
 
+        self._trail_true = _Trail(params.trail_s, self._shape_period_s)
+        self._trail_measured = _Trail(params.trail_s, self._shape_period_s)
         self._records: deque[CycleRecord] = deque()
         self._truth: deque[_Truth] = deque()
         self._events: deque[_Event] = deque()
@@ -457,8 +499,15 @@ class RerunTelemetry:
             (E_TIP_FEEDBACK, [200, 60, 200], 0.6),
         ):
             rec.log(ent, rr_mod.Points3D.from_fields(colors=[color], radii=[radius]), static=True)
-        for ent, color in ((E_BACKBONE_MODEL, [230, 140, 20]), (E_BACKBONE_TRUE, [230, 230, 230])):
-            rec.log(ent, rr_mod.LineStrips3D.from_fields(colors=[color], radii=[0.6]), static=True)
+        for ent, color, radius in (
+            (E_BACKBONE_MODEL, [230, 140, 20], 0.6),
+            (E_BACKBONE_TRUE, [230, 230, 230], 0.6),
+            (E_TRAIL_TRUE, [230, 230, 230], 0.25),
+            (E_TRAIL_MEASURED, [40, 90, 220], 0.25),
+        ):
+            rec.log(
+                ent, rr_mod.LineStrips3D.from_fields(colors=[color], radii=[radius]), static=True
+            )
 
     def attach(self, loop: ServoLoop) -> None:
         """Follow ``loop``'s state machine (state changes and faults become text logs) and log
@@ -688,6 +737,17 @@ class RerunTelemetry:
                 midx,
                 rr_mod.Scalars.columns(scalars=np.linalg.norm(p_meas - p_d[meas_rows], axis=1)),
             )
+            t_meas = t[meas_rows]
+            due = self._trail_measured.add(t_meas, p_meas)
+            if due:
+                rows = [meas_rows[i] for i, _ in due]
+                self._send(
+                    E_TRAIL_MEASURED,
+                    _time_columns(rr_mod, t[rows], cyc[rows]),
+                    rr_mod.LineStrips3D.columns(strips=[st for _, st in due]).partition(
+                        [1] * len(due)
+                    ),
+                )
 
         # Model backbone, decimated on the loop clock.
         shape_rows: list[int] = []
@@ -773,6 +833,14 @@ class RerunTelemetry:
         self._send(
             E_ERROR_TRUE, idx, rr_mod.Scalars.columns(scalars=np.linalg.norm(tip - p_d, axis=1))
         )
+        due = self._trail_true.add(t, tip)
+        if due:
+            trail_rows = [i for i, _ in due]
+            self._send(
+                E_TRAIL_TRUE,
+                _time_columns(rr_mod, t[trail_rows], cyc[trail_rows]),
+                rr_mod.LineStrips3D.columns(strips=[st for _, st in due]).partition([1] * len(due)),
+            )
         rows = [i for i, s in enumerate(truth) if s.shape is not None]
         if rows:
             strips = []

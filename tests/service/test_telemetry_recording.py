@@ -115,6 +115,8 @@ def test_every_entity_is_there_with_its_archetype(recorded: dict[str, Any]) -> N
         tm.E_TIP_FEEDBACK: "Points3D:positions",
         tm.E_BACKBONE_MODEL: "LineStrips3D:strips",
         tm.E_BACKBONE_TRUE: "LineStrips3D:strips",
+        tm.E_TRAIL_TRUE: "LineStrips3D:strips",
+        tm.E_TRAIL_MEASURED: "LineStrips3D:strips",
         tm.E_PSI: "Scalars:scalars",
         tm.E_CHI: "Scalars:scalars",
         tm.E_FEED: "Scalars:scalars",
@@ -265,3 +267,61 @@ def test_case_paths(tmp_path: Path) -> None:
     assert tm.case_rrd_path("out/run", "a") == "out/run-a.rrd"
     assert tm.case_rrd_path("out/", "a") == str(Path("out") / "a.rrd")
     assert tm.case_rrd_path(str(tmp_path), "a") == str(tmp_path / "a.rrd")
+
+
+def test_tip_trails_follow_the_tips_at_the_shape_rate(recorded: dict[str, Any]) -> None:
+    ch, recs, truth = recorded["chunks"], recorded["records"], recorded["truth"]
+    by_cycle = {r.cycle: tip for r, tip in zip(recs, truth, strict=True)}
+    meas_by_cycle = {r.cycle: r.p_meas_mm for r in recs if r.p_meas_mm is not None}
+    for ent, tips in ((tm.E_TRAIL_TRUE, by_cycle), (tm.E_TRAIL_MEASURED, meas_by_cycle)):
+        pairs = []
+        for c in ch[ent]:
+            rb = c.to_record_batch()
+            pairs += zip(
+                rb.column("cycle").to_pylist(),
+                rb.column("LineStrips3D:strips").to_pylist(),
+                strict=True,
+            )
+        pairs.sort(key=lambda p: p[0])
+        assert len(pairs) >= 5, ent
+        t_of = {r.cycle: r.t_s for r in recs}
+        # One strip per 1/25 s of the tip's samples, each ending at the tip of its cycle and
+        # growing (the run is shorter than the 5 s trail).
+        gaps = np.diff([t_of[c] for c, _ in pairs])
+        assert gaps.min() >= 1.0 / 25.0 - 1e-9, ent
+        sizes = [len(s[0]) for _, s in pairs]
+        assert sizes == sorted(sizes) and sizes[-1] > sizes[0], ent
+        for cyc, strips in pairs:
+            np.testing.assert_allclose(strips[0][-1], tips[cyc], atol=1e-5)
+    # The run is shorter than the trail: the last true strip reaches back to the first sample.
+    cyc, strips = _cols(ch[tm.E_TRAIL_TRUE])
+    last = np.array(strips[int(np.argmax(cyc))][0])
+    np.testing.assert_allclose(last[0], truth[0], atol=1e-5)
+
+
+def _cols(chunks: list[Any]) -> tuple[list[int], list[Any]]:
+    cyc: list[int] = []
+    strips: list[Any] = []
+    for c in chunks:
+        rb = c.to_record_batch()
+        cyc += rb.column("cycle").to_pylist()
+        strips += rb.column("LineStrips3D:strips").to_pylist()
+    return cyc, strips
+
+
+def test_a_trail_keeps_the_last_window_only() -> None:
+    t = np.arange(0.0, 3.0, 0.002)
+    p = np.stack([t, np.zeros_like(t), np.zeros_like(t)], axis=1)
+    trail = tm._Trail(window_s=1.0, period_s=0.1, max_points=100)
+    due = trail.add(t[:700], p[:700]) + [(i + 700, s) for i, s in trail.add(t[700:], p[700:])]
+    rows = [i for i, _ in due]
+    assert rows[0] == 0
+    np.testing.assert_allclose(np.diff(t[rows]), 0.1, atol=0.0021)
+    for i, strip in due:
+        x = strip[:, 0]
+        assert x[-1] == t[i]  # ends at the sample it is logged at
+        assert x[0] >= t[i] - 1.0 - 1e-9  # nothing older than the window
+        if t[i] > 1.1:
+            assert x[0] <= t[i] - 1.0 + 0.011  # and the whole window (one spacing of slack)
+        assert len(strip) <= 102
+        assert np.all(np.diff(x) > 0)
