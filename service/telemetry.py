@@ -174,7 +174,9 @@ class _Trail:
     holds at most about ``max_points`` points however fast the tip is sampled. Logger thread
     only."""
 
-    def __init__(self, window_s: float, period_s: float, max_points: int = 500) -> None:
+    # 100 points: a 5 s trail sampled every 50 ms, smooth at the tip's speeds; at 10 Hz the
+    # two trails add ~16 kB/s, under 3 % of what the per-cycle entities write (~630 kB/s).
+    def __init__(self, window_s: float, period_s: float, max_points: int = 100) -> None:
         self.window_s = window_s
         self.period_s = period_s
         self.spacing_s = window_s / max_points
