@@ -13,6 +13,7 @@ drift.
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Any
 
@@ -92,4 +93,8 @@ def watch(
                         break
             except KeyboardInterrupt:
                 pass
+    counts = tel.counts()
+    if counts["dropped"] or "error" in counts:
+        # The logger never stops the watch; say so rather than leave a silent gap.
+        print(f"contiq watch: telemetry incomplete: {counts}", file=sys.stderr)
     return 0

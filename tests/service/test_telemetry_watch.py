@@ -189,3 +189,33 @@ def test_sampled_frames_keep_the_cycle_and_the_period(tmp_path: Path) -> None:
     s = _summary(tmp_path / "w.rrd")
     np.testing.assert_allclose(np.array(s["values"][tm.E_LOOP_PERIOD]), 2000.0)
     assert tm.E_TIP_TRUE not in s["timelines"]
+
+
+def test_a_logger_error_is_reported_not_swallowed(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    bad = {
+        "cycle": 0, "t_s": 0.0, "state": "ENABLED", "p_d_mm": [0.0, 0.0, 100.0],
+        "v_d_mm_s": [0.0] * 3, "p_fb_mm": [0.0, 0.0, 100.0], "p_model_mm": [0.0, 0.0, 100.0],
+        "p_meas_mm": None, "tracker_frame": 0, "chi": [0.0] * 5, "chi_dot": [0.0] * 6,
+        "motors": [0.0] * 6, "qp_status": "OK", "active": [], "governor_alpha": 1.0,
+        "governor_limit": None, "solve_us": 0.0, "compute_us": 50.0, "overrun": False,
+        "hold_reason": None, "p_true_mm": None,
+    }  # fmt: skip
+
+    class Frames:
+        def __init__(self, url: str) -> None: ...
+        def __enter__(self) -> "Frames":
+            return self
+
+        def __exit__(self, *exc: object) -> None: ...
+        def telemetry(self, rate_hz: float, shape: bool) -> list[dict[str, Any]]:
+            return [bad]  # χ with 5 entries: the logger fails on it
+
+    mp = pytest.MonkeyPatch()
+    mp.setattr(watch_mod, "Client", Frames)
+    try:
+        assert watch_mod.watch("http://x", rrd=str(tmp_path / "w.rrd")) == 0
+    finally:
+        mp.undo()
+    assert "telemetry incomplete" in capsys.readouterr().err
