@@ -57,9 +57,15 @@ E_TIP_FEEDBACK = "world/tip/feedback"
 E_BACKBONE_MODEL = "world/backbone/model"
 E_BACKBONE_TRUE = "world/backbone/true"
 E_BASE_MARKER = "world/base_marker"
-E_PSI = "config/psi"
-E_CHI = "config/chi"
-E_MOTORS = "motors/setpoint"
+E_TRAIL_TRUE = "world/trail/true"
+E_TRAIL_MEASURED = "world/trail/measured"
+# One unit per entity (and per plot): the configuration's angles apart from the feed d, the
+# rotation motor apart from the linear ones.
+E_PSI = "config/psi_rad"
+E_CHI = "config/chi_rad"
+E_FEED = "config/feed_mm"
+E_MOTOR_ROT = "motors/rotation_rad"
+E_MOTOR_LIN = "motors/linear_mm"
 E_STROKE_SEG = ("strokes/seg1", "strokes/seg2")
 E_STROKE_LIMIT = ("strokes/seg1_limit", "strokes/seg2_limit")
 E_STROKE_USE = "strokes/utilisation"
@@ -80,6 +86,9 @@ TIMELINE_CYCLE = "cycle"
 TIMELINE_FRAME = "tracker_frame"
 
 _N_SEG1_RODS = 4
+# Columns of Ψ and χ (kinematics.PSI_NAMES, CHI_NAMES) that are angles (rad); column 1 is d (mm).
+_ANGLE_COLS = [0, 2, 3, 4, 5]
+_FEED_COL = 1
 
 
 @dataclass(frozen=True)
@@ -93,6 +102,10 @@ class TelemetryParams:
     logger drains it; ``shape_rate_hz`` (Hz, loop-clock time) is the rate of the backbone
     shapes, which cost far more than a point; ``path_samples`` the number of points of the
     static target path; ``recording_name`` names the recording in the viewer.
+    ``trail_s`` (s, loop-clock time) is how far back the tip trails reach.
+    ``wait_for_loop``: the logger does each send right after a ``submit`` (the servo loop's
+    idle window); off for a feeder with no loop to protect (``contiq watch``), where waiting
+    for the next frame would only add latency.
     """
 
     rrd_path: str | None = None
@@ -107,6 +120,8 @@ class TelemetryParams:
     path_samples: int = 1000
     recording_name: str = "contiq"
     application_id: str = "contiq"
+    wait_for_loop: bool = True
+    trail_s: float = 5.0
 
     def __post_init__(self) -> None:
         if self.rrd_path is not None and not self.rrd_path.strip():
@@ -126,6 +141,8 @@ class TelemetryParams:
             raise ValueError(
                 f"telemetry.shape_rate_hz must be in (0, 1000] Hz, got {self.shape_rate_hz!r}"
             )
+        if not (math.isfinite(self.trail_s) and 0.0 < self.trail_s <= 600.0):
+            raise ValueError(f"telemetry.trail_s must be in (0, 600] s, got {self.trail_s!r}")
         if self.path_samples < 2:
             raise ValueError(f"telemetry.path_samples must be >= 2, got {self.path_samples!r}")
 
@@ -151,6 +168,42 @@ class _Event:
     text: str
 
 
+class _Trail:
+    """The last ``window_s`` of a tip's path (loop-clock time), for a line strip logged at the
+    shape rate. Points closer than ``window_s / max_points`` in time are skipped, so a strip
+    holds at most about ``max_points`` points however fast the tip is sampled. Logger thread
+    only."""
+
+    # 100 points: a 5 s trail sampled every 50 ms, smooth at the tip's speeds; at 10 Hz the
+    # two trails add ~16 kB/s, under 3 % of what the per-cycle entities write (~630 kB/s).
+    def __init__(self, window_s: float, period_s: float, max_points: int = 100) -> None:
+        self.window_s = window_s
+        self.period_s = period_s
+        self.spacing_s = window_s / max_points
+        self._t: deque[float] = deque()
+        self._p: deque[Array] = deque()
+        self._next_due_s = -math.inf
+
+    def add(self, t: Array, p: Array) -> list[tuple[int, Array]]:
+        """Append the samples (``t`` s, ``p`` (N, 3) mm); return (row, strip) for every row at
+        which a strip is due (the first sample, then one per ``period_s``)."""
+        out: list[tuple[int, Array]] = []
+        for i in range(len(t)):
+            ti = float(t[i])
+            if not self._t or ti - self._t[-1] >= self.spacing_s:
+                self._t.append(ti)
+                self._p.append(p[i])
+            while self._t and self._t[0] < ti - self.window_s:
+                self._t.popleft()
+                self._p.popleft()
+            if ti >= self._next_due_s:
+                self._next_due_s = ti + self.period_s
+                # The strip ends at this very sample, even when it was skipped as too close.
+                strip = np.array([*self._p, p[i]]) if self._t[-1] != ti else np.array(self._p)
+                out.append((i, strip))
+        return out
+
+
 def _time_columns(rr_mod: Any, t_s: Array, cycle: NDArray[np.int64]) -> list[Any]:
     return [
         rr_mod.TimeColumn(TIMELINE_TIME, duration=t_s),
@@ -158,28 +211,89 @@ def _time_columns(rr_mod: Any, t_s: Array, cycle: NDArray[np.int64]) -> list[Any
     ]
 
 
-def default_blueprint() -> Any:
-    """The default layout: the manipulator in 3D beside the error, the strokes against their
-    limits and the timing, with the event log below the 3D view."""
+#: Half the angle (rad) the framed points fill as seen from the eye: 20° fits the viewer's
+#: vertical field of view with room to spare (a 3D view is wider than tall).
+FRAME_HALF_ANGLE_RAD = math.radians(20.0)
+#: Where the eye looks from, relative to the framed points: front-right and above, so the
+#: feed axis (z, up) and both bending planes are seen at once.
+EYE_DIRECTION = (1.0, -1.2, 0.7)
+
+
+class Eye(NamedTuple):
+    """A 3D view's camera: ``position_mm`` and ``look_target_mm`` in the base frame."""
+
+    position_mm: Array
+    look_target_mm: Array
+
+
+def frame_points(points_mm: ArrayLike, margin: float = 0.15, min_radius_mm: float = 5.0) -> Eye:
+    """An eye that sees every point of ``points_mm`` (N, 3): the bounding box's sphere,
+    ``margin`` larger (the tip strays from the target), fills ``FRAME_HALF_ANGLE_RAD``."""
+    pts = np.asarray(points_mm, dtype=float).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if pts.size == 0:
+        pts = np.zeros((1, 3))
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    centre = (lo + hi) / 2.0
+    radius = max(float(np.linalg.norm(hi - lo)) / 2.0 * (1.0 + margin), min_radius_mm)
+    direction = np.asarray(EYE_DIRECTION) / np.linalg.norm(EYE_DIRECTION)
+    return Eye(centre + radius / math.sin(FRAME_HALF_ANGLE_RAD) * direction, centre)
+
+
+def rest_eye(manipulator: ManipulatorParams) -> Eye:
+    """The framing before a reference is known: the straight manipulator, base to tip."""
+    return frame_points(kinematics.backbone_points_chi(manipulator, np.zeros(6)))
+
+
+def default_blueprint(eye: Eye | None = None) -> Any:
+    """The default layout: the manipulator in 3D above the event and QP status logs, beside
+    the tip error, a tab group of the configuration, strokes, motors and QP, and the timing.
+    One unit per plot, named in its title (several entities share a subtree but not a unit,
+    hence the ``contents`` filters)."""
     import rerun.blueprint as rrb
+
+    def plot(name: str, *entities: str) -> Any:
+        return rrb.TimeSeriesView(origin="/", contents=[f"+ /{e}" for e in entities], name=name)
 
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial3DView(origin="/world", name="manipulator and paths (mm)"),
-                rrb.TextLogView(origin="/events", name="state changes and faults"),
-                row_shares=[4, 1],
+                rrb.Spatial3DView(
+                    origin="/world",
+                    name="manipulator and paths (mm)",
+                    eye_controls=None
+                    if eye is None
+                    else rrb.EyeControls3D(
+                        position=eye.position_mm.tolist(),
+                        look_target=eye.look_target_mm.tolist(),
+                        eye_up=[0.0, 0.0, 1.0],
+                    ),
+                ),
+                rrb.Horizontal(
+                    rrb.TextLogView(origin=f"/{E_EVENTS}", name="state changes and faults"),
+                    rrb.TextLogView(origin=f"/{E_QP_STATUS}", name="QP status changes"),
+                ),
+                row_shares=[3, 1],
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(origin="/error", name="tip error (mm)"),
+                plot("tip error (mm)", E_ERROR_TRUE, E_ERROR_MEASURED, E_ERROR_FEEDBACK),
                 rrb.Tabs(
-                    rrb.TimeSeriesView(origin="/strokes", name="backbone strokes vs limits (mm)"),
-                    rrb.TimeSeriesView(origin="/config", name="configuration Ψ, χ"),
-                    rrb.TimeSeriesView(origin="/motors", name="motor setpoints"),
-                    rrb.TimeSeriesView(origin="/qp", name="QP active rows, governor"),
+                    plot("backbone strokes vs limits (mm)", *E_STROKE_SEG, *E_STROKE_LIMIT),
+                    plot("stroke utilisation |q|/limit (ratio)", E_STROKE_USE),
+                    plot("Ψ/χ angles (rad)", E_PSI, E_CHI),
+                    plot("feed d (mm)", E_FEED),
+                    plot("motor setpoints: feed, sliders (mm)", E_MOTOR_LIN),
+                    plot("motor setpoint: rotation (rad)", E_MOTOR_ROT),
+                    plot("QP active rows (count)", E_QP_ACTIVE),
+                    plot("limit governor α (ratio)", E_QP_ALPHA),
                 ),
-                rrb.TimeSeriesView(origin="/timing", name="QP solve and loop compute (µs)"),
-                rrb.TextLogView(origin="/qp/status", name="QP status changes"),
+                plot(
+                    "timing: QP solve, loop compute, period (µs)",
+                    E_QP_SOLVE,
+                    E_LOOP_COMPUTE,
+                    E_LOOP_PERIOD,
+                ),
+                plot("overruns (count)", E_OVERRUNS),
                 row_shares=[3, 3, 3, 1],
             ),
             column_shares=[3, 2],
@@ -268,7 +382,12 @@ class RerunTelemetry:
         self._stroke_max = np.array([smax[0]] * _N_SEG1_RODS + [smax[1]] * 16, dtype=float)
         self._A = self._A[: self._stroke_max.size]
         self._shape_period_s = 1.0 / params.shape_rate_hz
+        from drivers.interfaces import MOTOR_UNITS
 
+        self._motor_rad = np.array([u == "rad" for u in MOTOR_UNITS])
+
+        self._trail_true = _Trail(params.trail_s, self._shape_period_s)
+        self._trail_measured = _Trail(params.trail_s, self._shape_period_s)
         self._records: deque[CycleRecord] = deque()
         self._truth: deque[_Truth] = deque()
         self._events: deque[_Event] = deque()
@@ -316,7 +435,7 @@ class RerunTelemetry:
             server = rr_mod.GrpcServerSink(bind_ip=p.serve_host, port=p.serve_port)
             self.serve_uri = server.uri
             sinks.append(server)
-        self.rec.set_sinks(*sinks, default_blueprint=default_blueprint())
+        self.rec.set_sinks(*sinks, default_blueprint=default_blueprint(rest_eye(self.manipulator)))
 
     def _log_static(self) -> None:
         rr_mod = self._rr
@@ -344,17 +463,24 @@ class RerunTelemetry:
             rr_mod.SeriesLines(names=["seg1 max |q|/limit", "seg2 max |q|/limit"]),
             static=True,
         )
-        rec.log(E_PSI, rr_mod.SeriesLines(names=list(kinematics.PSI_NAMES)), static=True)
-        rec.log(E_CHI, rr_mod.SeriesLines(names=list(kinematics.CHI_NAMES)), static=True)
+        # Ψ and χ share φ: the prefix tells the two series apart in the one angle plot.
+        for ent, names, tag in (
+            (E_PSI, kinematics.PSI_NAMES, "Ψ"),
+            (E_CHI, kinematics.CHI_NAMES, "χ"),
+        ):
+            rec.log(
+                ent,
+                rr_mod.SeriesLines(names=[f"{tag} {names[i]}" for i in _ANGLE_COLS]),
+                static=True,
+            )
+        rec.log(E_FEED, rr_mod.SeriesLines(names=["d_mm"], colors=[[40, 160, 160]]), static=True)
         from drivers.interfaces import MOTOR_NAMES, MOTOR_UNITS
 
-        rec.log(
-            E_MOTORS,
-            rr_mod.SeriesLines(
-                names=[f"{n} ({u})" for n, u in zip(MOTOR_NAMES, MOTOR_UNITS, strict=True)]
-            ),
-            static=True,
-        )
+        for ent, unit in ((E_MOTOR_ROT, "rad"), (E_MOTOR_LIN, "mm")):
+            motor_names = [
+                f"{n} ({u})" for n, u in zip(MOTOR_NAMES, MOTOR_UNITS, strict=True) if u == unit
+            ]
+            rec.log(ent, rr_mod.SeriesLines(names=motor_names), static=True)
         for ent, name, color in (
             (E_ERROR_TRUE, "true |p - p_d|", [40, 160, 40]),
             (E_ERROR_MEASURED, "measured |p_meas - p_d|", [40, 90, 220]),
@@ -375,8 +501,15 @@ class RerunTelemetry:
             (E_TIP_FEEDBACK, [200, 60, 200], 0.6),
         ):
             rec.log(ent, rr_mod.Points3D.from_fields(colors=[color], radii=[radius]), static=True)
-        for ent, color in ((E_BACKBONE_MODEL, [230, 140, 20]), (E_BACKBONE_TRUE, [230, 230, 230])):
-            rec.log(ent, rr_mod.LineStrips3D.from_fields(colors=[color], radii=[0.6]), static=True)
+        for ent, color, radius in (
+            (E_BACKBONE_MODEL, [230, 140, 20], 0.6),
+            (E_BACKBONE_TRUE, [230, 230, 230], 0.6),
+            (E_TRAIL_TRUE, [230, 230, 230], 0.25),
+            (E_TRAIL_MEASURED, [40, 90, 220], 0.25),
+        ):
+            rec.log(
+                ent, rr_mod.LineStrips3D.from_fields(colors=[color], radii=[radius]), static=True
+            )
 
     def attach(self, loop: ServoLoop) -> None:
         """Follow ``loop``'s state machine (state changes and faults become text logs) and log
@@ -419,6 +552,8 @@ class RerunTelemetry:
             self._rr.LineStrips3D([pts], colors=[[40, 200, 40]], radii=[0.3]),
             static=True,
         )
+        # Reframe the 3D view on the path (the tip works there), replacing the rest framing.
+        self.rec.send_blueprint(default_blueprint(frame_points(pts)))
 
     # --- the hot path (the control thread) ----------------------------------------------------
 
@@ -540,9 +675,13 @@ class RerunTelemetry:
             idx,
             rr_mod.Scalars.columns(scalars=np.linalg.norm(p_fb - p_d, axis=1)),
         )
-        self._send(E_CHI, idx, rr_mod.Scalars.columns(scalars=chi))
-        self._send(E_PSI, idx, rr_mod.Scalars.columns(scalars=kinematics.chi_to_psi(chi)))
-        self._send(E_MOTORS, idx, rr_mod.Scalars.columns(scalars=motors))
+        psi = kinematics.chi_to_psi(chi)
+        self._send(E_CHI, idx, rr_mod.Scalars.columns(scalars=chi[:, _ANGLE_COLS]))
+        self._send(E_PSI, idx, rr_mod.Scalars.columns(scalars=psi[:, _ANGLE_COLS]))
+        self._send(E_FEED, idx, rr_mod.Scalars.columns(scalars=chi[:, _FEED_COL]))
+        rot = self._motor_rad
+        self._send(E_MOTOR_ROT, idx, rr_mod.Scalars.columns(scalars=motors[:, rot]))
+        self._send(E_MOTOR_LIN, idx, rr_mod.Scalars.columns(scalars=motors[:, ~rot]))
         q = chi @ self._A.T
         smax = self.manipulator.stroke_max_mm
         use = np.abs(q) / self._stroke_max
@@ -574,8 +713,10 @@ class RerunTelemetry:
                 rr_mod.Scalars.columns(scalars=solve[solved]),
             )
         period_us = np.full(2, float("nan"))
-        if n >= 2:
-            period_us[:] = np.median(np.diff(t)) * 1e6
+        # Per cycle, not per record: `contiq watch` sees one record per frame, many cycles apart.
+        dc = np.diff(cyc)
+        if (dc > 0).any():
+            period_us[:] = np.median(np.diff(t)[dc > 0] / dc[dc > 0]) * 1e6
         if math.isfinite(period_us[0]):
             self._send(
                 E_LOOP_PERIOD,
@@ -598,6 +739,17 @@ class RerunTelemetry:
                 midx,
                 rr_mod.Scalars.columns(scalars=np.linalg.norm(p_meas - p_d[meas_rows], axis=1)),
             )
+            t_meas = t[meas_rows]
+            due = self._trail_measured.add(t_meas, p_meas)
+            if due:
+                rows = [meas_rows[i] for i, _ in due]
+                self._send(
+                    E_TRAIL_MEASURED,
+                    _time_columns(rr_mod, t[rows], cyc[rows]),
+                    rr_mod.LineStrips3D.columns(strips=[st for _, st in due]).partition(
+                        [1] * len(due)
+                    ),
+                )
 
         # Model backbone, decimated on the loop clock.
         shape_rows: list[int] = []
@@ -621,7 +773,11 @@ class RerunTelemetry:
     def _await_window(self) -> None:
         """Wait (≤ 20 ms) for the control thread to finish its cycle, unless it has stopped
         submitting (a run that ended, a drain) or the logger is closing."""
-        if self._stop.is_set() or time.monotonic() - self._last_submit_wall > 0.05:
+        if (
+            not self.params.wait_for_loop
+            or self._stop.is_set()
+            or time.monotonic() - self._last_submit_wall > 0.05
+        ):
             return
         self._window.wait(0.02)
         self._window.clear()
@@ -679,6 +835,14 @@ class RerunTelemetry:
         self._send(
             E_ERROR_TRUE, idx, rr_mod.Scalars.columns(scalars=np.linalg.norm(tip - p_d, axis=1))
         )
+        due = self._trail_true.add(t, tip)
+        if due:
+            trail_rows = [i for i, _ in due]
+            self._send(
+                E_TRAIL_TRUE,
+                _time_columns(rr_mod, t[trail_rows], cyc[trail_rows]),
+                rr_mod.LineStrips3D.columns(strips=[st for _, st in due]).partition([1] * len(due)),
+            )
         rows = [i for i, s in enumerate(truth) if s.shape is not None]
         if rows:
             strips = []
