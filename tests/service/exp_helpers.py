@@ -72,3 +72,21 @@ def write_files(
     sweep = tmp / "sweep.toml"
     sweep.write_text(sweep_body, encoding="utf-8")
     return sweep
+
+
+#: A short real run (a 5 mm move to a point, closed loop, 100 g): the base scenario of the
+#: sweep tests that run the simulator.
+SHORT_POINT_BASE = """version = 1
+name = "short"
+seed = 0
+settle_s = 0.1
+[controller]
+type = "qp"
+loop = "closed"
+period_ms = 2.0
+[trajectory]
+kind = "point"
+target_mm = [5.0, 0.0, 195.0]
+[plant]
+tip_load_g = 100.0
+"""

@@ -8,23 +8,10 @@ import pytest
 
 pytest.importorskip("drivers.sim")
 
+from exp_helpers import SHORT_POINT_BASE as BASE
+
 from service.cli import _executor, _resume_command, build_parser, main
 from service.experiments import DaskExecutor, ResultStore, load_sweep
-
-BASE = """version = 1
-name = "short"
-seed = 0
-settle_s = 0.1
-[controller]
-type = "qp"
-loop = "closed"
-period_ms = 2.0
-[trajectory]
-kind = "point"
-target_mm = [5.0, 0.0, 195.0]
-[plant]
-tip_load_g = 100.0
-"""
 
 SWEEP = """version = 1
 name = "tiny"
