@@ -29,6 +29,7 @@ import os
 import re
 import secrets
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -107,10 +108,30 @@ class Walk:
         dst.write_text("\n".join(lines) + "\n", encoding="utf-8")
         return str(dst)
 
+    def fresh_results(self, sweep_file: str) -> None:
+        """A sweep's results folder left by an earlier walk is removed (a marker file says
+        so); one without the marker holds somebody's results and is left alone."""
+        name = tomllib.loads((ROOT / sweep_file).read_text(encoding="utf-8"))["name"]
+        folder = ROOT / "out" / "sweeps" / name
+        if (folder / ".readme-check").exists():
+            shutil.rmtree(folder)
+
+    def mark_results(self, sweep_file: str) -> None:
+        name = tomllib.loads((ROOT / sweep_file).read_text(encoding="utf-8"))["name"]
+        folder = ROOT / "out" / "sweeps" / name
+        if folder.is_dir():
+            (folder / ".readme-check").write_text("written by bench/readme_check.py\n")
+
     def experiment(self, cmd: str) -> None:
         words = shlex.split(cmd)
+        files = [w for w in words if w.startswith("scenarios/sweeps/") and w.endswith(".toml")]
+        if " sweep " in cmd and "--resume" not in words:
+            for f in files:
+                self.fresh_results(f)
         if self.full:
             self.check(cmd)
+            for f in files:
+                self.mark_results(f)
             return
         new = []
         for w in words:
@@ -124,6 +145,8 @@ class Walk:
             shlex.join(new),
             note="quick copy: 10 mm cube, one seed" + (", 4 trials" if "tune" in words else ""),
         )
+        for f in files:
+            self.mark_results(f)
 
     # --- the blocks that need more than running a command ------------------------------------
 
@@ -204,8 +227,8 @@ class Walk:
                 continue
             elif cmd.startswith(".venv/bin/rerun "):
                 self.viewer(cmd)
-            elif "--executor dask" in cmd:
-                self.record(cmd, "skipped", "a Dask cluster (SWEEP, HOST are placeholders)")
+            elif re.search(r"\b(SWEEP|HOST)\b", cmd):
+                self.record(cmd, "skipped", "SWEEP and HOST are placeholders")
             elif " sweep " in cmd or " tune " in cmd:
                 if "--dry-run" in cmd:
                     self.check(cmd)

@@ -66,8 +66,9 @@ START_TOLERANCE_MM = 1e-3
 HIST_BIN_US = 1.0
 HIST_MAX_US = 50_000.0
 TRIM_EVERY = 500
-#: Spacing (mm) of the points along a planned path that are checked for reachability.
-REACH_STEP_MM = 2.0
+#: Spacing (mm) of the points along a planned path that are checked for reachability (a
+#: cube's 1200 mm are 240 warm-started IK solves, in the caller's thread).
+REACH_STEP_MM = 5.0
 #: How many events (state changes, faults, motion) the service keeps for late readers.
 EVENTS_KEPT = 1000
 
@@ -392,6 +393,9 @@ class Engine:
             res = kinematics.solve_ik(
                 self.params, p, chi, tol_mm=1e-3, max_iter=100, n_sides=self.n_sides
             )
+            # Planning runs beside the servo loop in this interpreter: hand the lock over
+            # after every solve, so a long path cannot hold the loop off its deadlines.
+            time.sleep(0)
             if res.residual_mm > tol:
                 raise CommandError(
                     422,
