@@ -28,6 +28,23 @@ P = kinematics.ManipulatorParams()
 SINK_ONLY = {tm.E_TARGET_PATH, tm.E_BASE_MARKER, tm.E_BACKBONE_TRUE}
 
 
+def watch_frames(frames: list[dict[str, Any]], rrd: Path) -> int:
+    """``contiq watch`` to ``rrd`` on a stand-in client that yields ``frames``."""
+
+    class Frames:
+        def __init__(self, url: str) -> None: ...
+        def __enter__(self) -> "Frames":
+            return self
+
+        def __exit__(self, *exc: object) -> None: ...
+        def telemetry(self, rate_hz: float, shape: bool) -> list[dict[str, Any]]:
+            return frames
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(watch_mod, "Client", Frames)
+        return watch_mod.watch("http://127.0.0.1:1", rrd=str(rrd))
+
+
 def _summary(path: Path) -> dict[str, Any]:
     """Per (entity, static): the timelines and component columns; plus the application id."""
     reader = RrdReader(path)
@@ -99,21 +116,7 @@ def both(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         tel.log_reference(ref)
         loop.run_until(0.3)
 
-    class Frames:
-        def __init__(self, url: str) -> None: ...
-        def __enter__(self) -> "Frames":
-            return self
-
-        def __exit__(self, *exc: object) -> None: ...
-        def telemetry(self, rate_hz: float, shape: bool) -> list[dict[str, Any]]:
-            return frames
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(watch_mod, "Client", Frames)
-    try:
-        assert watch_mod.watch("http://127.0.0.1:1", rrd=str(d / "watch.rrd")) == 0
-    finally:
-        mp.undo()
+    assert watch_frames(frames, d / "watch.rrd") == 0
     return {"run": _summary(d / "run.rrd"), "watch": _summary(d / "watch.rrd"), "n": len(frames)}
 
 
@@ -171,21 +174,7 @@ def test_sampled_frames_keep_the_cycle_and_the_period(tmp_path: Path) -> None:
     rec = watch_mod.record_from_frame(frames[1])
     assert rec.cycle == 15 and rec.state.value == "ENABLED" and rec.active == ()
 
-    class Frames:
-        def __init__(self, url: str) -> None: ...
-        def __enter__(self) -> "Frames":
-            return self
-
-        def __exit__(self, *exc: object) -> None: ...
-        def telemetry(self, rate_hz: float, shape: bool) -> list[dict[str, Any]]:
-            return frames
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(watch_mod, "Client", Frames)
-    try:
-        watch_mod.watch("http://x", rrd=str(tmp_path / "w.rrd"))
-    finally:
-        mp.undo()
+    watch_frames(frames, tmp_path / "w.rrd")
     s = _summary(tmp_path / "w.rrd")
     np.testing.assert_allclose(np.array(s["values"][tm.E_LOOP_PERIOD]), 2000.0)
     assert tm.E_TIP_TRUE not in s["timelines"]
@@ -203,19 +192,6 @@ def test_a_logger_error_is_reported_not_swallowed(
         "hold_reason": None, "p_true_mm": None,
     }  # fmt: skip
 
-    class Frames:
-        def __init__(self, url: str) -> None: ...
-        def __enter__(self) -> "Frames":
-            return self
-
-        def __exit__(self, *exc: object) -> None: ...
-        def telemetry(self, rate_hz: float, shape: bool) -> list[dict[str, Any]]:
-            return [bad]  # χ with 5 entries: the logger fails on it
-
-    mp = pytest.MonkeyPatch()
-    mp.setattr(watch_mod, "Client", Frames)
-    try:
-        assert watch_mod.watch("http://x", rrd=str(tmp_path / "w.rrd")) == 0
-    finally:
-        mp.undo()
+    # χ with 5 entries: the logger fails on it.
+    assert watch_frames([bad], tmp_path / "w.rrd") == 0
     assert "telemetry incomplete" in capsys.readouterr().err
