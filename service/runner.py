@@ -194,9 +194,7 @@ def _run_on(
     if plant.realtime and loop.state.state is not OperatingState.FAULT:
         # Planning and logging the reference pauses the command stream for longer than the
         # board's watchdog allows: hold explicitly; the loop's next command resumes.
-        hold = getattr(plant.link, "hold", None)
-        if callable(hold):
-            hold()
+        plant.hold()
     auto_hz = None
     if (
         sc.controller.loop == "closed"
@@ -213,7 +211,7 @@ def _run_on(
             t1, t2 = build.lead_terms(
                 auto_hz, sc.estimator.plant_damping, sc.estimator.actuator_tau_s
             )
-            built.controller.set_law(lead_s=t1, lead2_s2=t2)
+            built.controller.set_gains(lead_s=t1, lead2_s2=t2)
     ref = build.make_reference(sc, params, loop.feedback_tip())
     if rerun_sink is not None:
         rerun_sink.log_reference(ref)
@@ -313,9 +311,7 @@ def _run_on(
                 t_next = clock.now_s()  # after a long stall, do not burst to catch up
             clock.sleep_until(t_next)
     if braking and loop.state.state is not OperatingState.FAULT:
-        hold = getattr(plant.link, "hold", None)
-        if callable(hold):
-            hold()
+        plant.hold()
     wall = time.perf_counter() - wall0
     close_error: str | None = None
     try:

@@ -605,6 +605,13 @@ class Plant:
             if callable(close):
                 close()
 
+    def hold(self) -> None:
+        """Ask the actuators to hold where they are (a board disarms its watchdog until the
+        next command); the simulator's link needs nothing."""
+        hold = getattr(self.link, "hold", None)
+        if callable(hold):
+            hold()
+
     def true_tip_mm(self) -> np.ndarray | None:
         """The simulator's true tip (mm), None on hardware."""
         if self.robot is None:

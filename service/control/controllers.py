@@ -298,10 +298,6 @@ class QPController:
         weights = dataclasses.replace(self.weights, **w)
         self.law, self.weights = law, weights
 
-    def set_law(self, **values: float) -> None:
-        """Alias of :meth:`set_gains` for the law's terms (the lead after identification)."""
-        self.set_gains(**values)
-
     def reset(self, chi: Array) -> None:
         return None
 
