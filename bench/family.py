@@ -19,10 +19,11 @@ Off by default: measured, it made every plant worse (docs/results.md: the fit ta
 model's own static error, millimetres at error scales 1-3, for registration).
 
 Laws (each spelled out here, so the table does not change with the defaults): ``ours``
-(the QP law with online identification and the smoothed correction,
-``estimator.identify = true``, ``estimator.smooth_hz = 20``; both opt-in for now, see
-docs/results.md), ``paper`` (the paper's law, controller.type = paper at 20 ms) and
-``nominal`` (ours with the fixed 3.5 Hz / 0.15 model, smoothed: identify = false) and
+(the QP law with online identification, its nominal fallback and the smoothed correction,
+``estimator.identify = true``, ``estimator.id_fallback = "nominal"``,
+``estimator.smooth_hz = 20``: today's defaults), ``ours-none`` (the same with the no-lead
+fallback ``id_fallback = "none"``), ``paper`` (the paper's law, controller.type = paper at
+20 ms) and ``nominal`` (ours with the fixed 3.5 Hz / 0.15 model, smoothed: identify = false) and
 ``defaults`` (the scenario as it is, whatever the schema's defaults are).
 
 Prints the seed list, one line per run as it ends, then the table (true tip error mean/max
@@ -66,7 +67,12 @@ TARGET_MAX_MM = 1.2
 TARGET_RATIO = 2.0
 
 LAW_SETS: dict[str, list[str]] = {
-    "ours": ["estimator.identify=true", "estimator.smooth_hz=20"],
+    "ours": ["estimator.identify=true", "estimator.smooth_hz=20", "estimator.id_fallback=nominal"],
+    "ours-none": [
+        "estimator.identify=true",
+        "estimator.smooth_hz=20",
+        "estimator.id_fallback=none",
+    ],
     "paper": ["controller.type=paper", "controller.period_ms=20"],
     "nominal": ["estimator.identify=false", "estimator.smooth_hz=20"],
     "defaults": [],
@@ -215,7 +221,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="3 plants (0, 100, 200 g)")
     ap.add_argument("--seeds", help="comma-separated seeds (default: the printed list)")
-    ap.add_argument("--laws", default="ours,paper", help="of ours, paper, nominal, defaults")
+    ap.add_argument("--laws", default="ours,paper", help="of ours, ours-none, paper, nominal, defaults")
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--json", help="write the rows and the misses to this file")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")

@@ -230,6 +230,10 @@ def _vec(a: Any) -> list[float]:
     return [float(x) for x in np.asarray(a, dtype=float).ravel()]
 
 
+def _finite_or_none(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
 def telemetry_message(engine: ServiceEngine, shape: bool) -> dict[str, Any]:
     """One telemetry frame from the newest snapshot (plain JSON numbers, mm/rad/µs)."""
     snap = engine.snapshot
@@ -262,6 +266,9 @@ def telemetry_message(engine: ServiceEngine, shape: bool) -> dict[str, Any]:
         "late_us": r.late_us,
         "overrun": r.overrun,
         "hold_reason": r.hold_reason,
+        # NaN (nothing identified) is not JSON: null.
+        "identified_hz": _finite_or_none(r.identified_hz),
+        "identified_damping": _finite_or_none(r.identified_damping),
     }
     if shape:
         pts = kinematics.backbone_points_chi(engine.params, r.chi)

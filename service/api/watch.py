@@ -13,6 +13,7 @@ drift.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from typing import Any
@@ -30,6 +31,10 @@ VIEWER_PORT = 9876
 
 def _vec(v: Any) -> np.ndarray:
     return np.asarray(v, dtype=float)
+
+
+def _nan_if_none(x: Any) -> float:
+    return math.nan if x is None else float(x)
 
 
 def record_from_frame(msg: dict[str, Any]) -> CycleRecord:
@@ -57,6 +62,8 @@ def record_from_frame(msg: dict[str, Any]) -> CycleRecord:
         overrun=bool(msg["overrun"]),
         hold_reason=msg["hold_reason"],
         late_us=float(msg.get("late_us", 0.0)),
+        identified_hz=_nan_if_none(msg.get("identified_hz")),
+        identified_damping=_nan_if_none(msg.get("identified_damping")),
     )
 
 

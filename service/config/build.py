@@ -356,6 +356,7 @@ def estimator_params(sc: Scenario) -> EstimatorParams:
             identification=ident,
             fallback_cutoff_hz=e.fallback_cutoff_hz,
             smooth_hz=e.smooth_hz,
+            fallback=e.id_fallback,
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None

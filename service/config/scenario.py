@@ -116,8 +116,10 @@ class EstimatorSection(_Section):
     offset, from the commands and the tracker during the motion; an extended Kalman filter,
     service/control/identification.py), starting from ``plant_hz``/``plant_damping``;
     the lead and the Smith predictor use the identified model once it is trusted, and until
-    then (or when it is lost) the fallback: the correction filter at
-    ``fallback_cutoff_hz`` (Hz) against the lagged model, no lead. ``id_*``: the filter's
+    then (or when it is lost) the fallback ``id_fallback``: "nominal" (the nominal
+    ``plant_hz``/``plant_damping`` response, its lead and ``cutoff_hz``, as without
+    identification) or "none" (the correction filter at ``fallback_cutoff_hz`` (Hz) against
+    the lagged model, no lead). ``id_*``: the filter's
     tracker noise ``id_noise_mm`` (mm RMS per axis), process noise per frame
     (``id_q_omega_rel`` relative, ``id_q_zeta``, ``id_q_delay_ms`` ms, ``id_q_offset_mm``
     mm, ``id_q_offset_rate_mm_s`` mm/s), initial spread (``id_p0_omega_rel``,
@@ -136,9 +138,10 @@ class EstimatorSection(_Section):
     gravity_dir: list[float] = Field(default_factory=lambda: [0.0, -1.0, 0.0])
     plant_damping: float = Field(0.15, gt=0.0, le=5.0)
     actuator_tau_s: float = Field(0.015, ge=0.0, le=1.0)
-    identify: bool = False
+    identify: bool = True
     fallback_cutoff_hz: float = Field(0.5, gt=0.0, le=1000.0)
-    smooth_hz: float = Field(0.0, ge=0.0, le=1000.0)
+    id_fallback: Literal["nominal", "none"] = "nominal"
+    smooth_hz: float = Field(20.0, ge=0.0, le=1000.0)
     id_noise_mm: float = Field(0.1, gt=0.0, le=10.0)
     id_q_omega_rel: float = Field(0.005, ge=0.0, le=1.0)
     id_q_zeta: float = Field(0.002, ge=0.0, le=1.0)

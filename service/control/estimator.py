@@ -59,10 +59,12 @@ class EstimatorParams:
     ``history_s`` how far back model positions are kept (must exceed the latency);
     ``plant_hz``, ``plant_damping``, ``actuator_tau_s`` the expected tip response (with
     ``identification``, its starting point: see service/control/identification.py);
-    ``fallback_cutoff_hz`` the correction filter's cut-off while the identified model is
-    not trusted; ``smooth_hz`` the bandwidth of the critically damped second-order filter
-    through which the correction reaches the estimate (0: none), so a tracker frame's step
-    is not passed on as a step of the command.
+    ``fallback`` what the controller uses while the identified model is not trusted:
+    "nominal" (the nominal response ``plant_hz``/``plant_damping``, its lead and
+    ``cutoff_hz``, as without identification) or "none" (no lead, the correction filter at
+    ``fallback_cutoff_hz`` against the lagged model); ``smooth_hz`` the bandwidth of the
+    critically damped second-order filter through which the correction reaches the
+    estimate (0: none), so a tracker frame's step is not passed on as a step of the command.
 
     The fields the scenario sets have no default here: the schema ([estimator]) is the one
     place they live. ``history_s`` is the estimator's own constant."""
@@ -76,6 +78,7 @@ class EstimatorParams:
     identification: IdentificationParams | None
     fallback_cutoff_hz: float
     smooth_hz: float
+    fallback: str
     history_s: float = 0.25
 
     def __post_init__(self) -> None:
@@ -90,6 +93,10 @@ class EstimatorParams:
         if self.identification is not None and self.plant_hz <= 0.0:
             raise ValueError(
                 f"estimator.identify needs a starting estimator.plant_hz > 0, got {self.plant_hz!r}"
+            )
+        if self.fallback not in ("nominal", "none"):
+            raise ValueError(
+                f"estimator.id_fallback must be 'nominal' or 'none', got {self.fallback!r}"
             )
         if self.gate_reset_after < 1:
             raise ValueError(
@@ -118,6 +125,8 @@ class TipEstimator:
     # With identification: the identifier and the response it is fitted on.
     ident: TipIdentifier | None = None
     _resp: ResponseState | None = None
+    # The nominal response beside it (what the "nominal" fallback compares with).
+    _nom: ResponseState | None = None
     # The correction as the estimate uses it (smooth_hz > 0) and its rate.
     _c_smooth: list[float] | None = None
     _c_rate: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -145,7 +154,16 @@ class TipEstimator:
             return 2.0 * math.pi * self.params.plant_hz, self.params.plant_damping
         if self.ident.trusted:
             return self.ident.omega, self.ident.zeta
+        if self.params.fallback == "nominal":
+            return 2.0 * math.pi * self.params.plant_hz, self.params.plant_damping
         return 0.0, 0.0
+
+    def _ref_slice(self, trusted: bool) -> slice:
+        """Where in a history row the reference of the model in use is: the identified
+        response (trusted), the nominal response or the lagged model (the fallbacks)."""
+        if trusted:
+            return slice(3, 6)
+        return slice(18, 21) if self.params.fallback == "nominal" else slice(0, 3)
 
     def predicted(self, t_s: float, p_model_mm: Array) -> Array:
         """Advance the expected tip response to the model input up to ``t_s``."""
@@ -189,15 +207,20 @@ class TipEstimator:
 
     def _predicted_identified(self, t_s: float, uu: list[float]) -> Array:
         """The response with the identifier's current ω, ζ, and its sensitivities: the
-        history row (lag, x, x', S_ω, S_ζ; 15 numbers)."""
+        history row (lag, x, x', S_ω, S_ζ, the lag's rate; then the nominal response's
+        position and rate: 24 numbers)."""
         assert self.ident is not None
-        if self._resp is None:
+        prm = self.params
+        if self._resp is None or self._nom is None:
             self._resp = ResponseState(uu, t_s)
+            self._nom = ResponseState(uu, t_s)
         else:
-            self._resp.advance(
-                t_s, uu, self.params.actuator_tau_s, self.ident.omega, self.ident.zeta
+            self._resp.advance(t_s, uu, prm.actuator_tau_s, self.ident.omega, self.ident.zeta)
+            self._nom.advance(
+                t_s, uu, prm.actuator_tau_s, 2.0 * math.pi * prm.plant_hz, prm.plant_damping
             )
-        return np.array(self._resp.row(uu, self.params.actuator_tau_s))
+        row = self._resp.row(uu, prm.actuator_tau_s)
+        return np.array([*row, *self._nom.pos, *self._nom.vel])
 
     def record_model(self, t_s: float, p_model_mm: Array) -> None:
         """Remember the (expected response to the) model tip at loop time ``t_s``; call once
@@ -231,13 +254,13 @@ class TipEstimator:
     def _reference_at(self, t_s: float) -> Array | None:
         """What a frame acquired at ``t_s`` is compared with: the expected response in
         use, at t_s − δ with identification (x when the identified model is trusted, the
-        lagged model in the fallback)."""
+        nominal response or the lagged model in the fallback)."""
         if self.ident is None:
             return self.model_at(t_s)
         row = self._row_at(t_s - self.ident.delay_s)
         if row is None:
             return None
-        return row[3:6] if self.ident.trusted else row[0:3]
+        return row[self._ref_slice(self.ident.trusted)]
 
     def _row_at(self, t_s: float) -> Array | None:
         """The history row at ``t_s``, extrapolated along its rates past the newest entry
@@ -252,6 +275,8 @@ class TipEstimator:
         out = row.copy()
         out[0:3] += ahead * row[15:18]
         out[3:6] += ahead * row[6:9]
+        if len(row) > 18:
+            out[18:21] += ahead * row[21:24]
         return out
 
     def model_at(self, t_s: float) -> Array | None:
@@ -309,7 +334,7 @@ class TipEstimator:
             return "outlier"
         dt = sample.timestamp_s - self.last_sample_t_s
         cutoff = self.params.cutoff_hz
-        if self.ident is not None and not self.ident.trusted:
+        if self.ident is not None and not self.ident.trusted and self.params.fallback == "none":
             cutoff = self.params.fallback_cutoff_hz
         alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff * max(dt, 0.0))
         self.correction_mm = self.correction_mm + alpha * innovation
@@ -335,14 +360,14 @@ class TipEstimator:
             row[15:18],
         )
         if self.ident.trusted != was:
-            # The comparison changes between the lagged model and the response: c takes the
-            # difference at once (p_meas − reference is what it filters), no transient.
+            # The comparison changes between the fallback's reference and the identified
+            # response: c takes the difference at once (p_meas − reference is what it
+            # filters), no transient.
             row_now = self._row_at(t_s - self.ident.delay_s)
             if row_now is not None:
-                ref = row_now[3:6] if self.ident.trusted else row_now[0:3]
-                self.correction_mm = self.correction_mm + (
-                    (row_now[0:3] if self.ident.trusted else row_now[3:6]) - ref
-                )
+                new = row_now[self._ref_slice(self.ident.trusted)]
+                old = row_now[self._ref_slice(was)]
+                self.correction_mm = self.correction_mm + (old - new)
 
     @property
     def rejected_in_row(self) -> int:

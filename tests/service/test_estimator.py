@@ -13,8 +13,11 @@ from service.control.estimator import TipEstimator
 
 D = build.default_parameters()
 # The estimator compared with the model itself (no expected tip response): what these tests
-# check is the alignment in time and the gating, not the response model.
-BASE = dataclasses.replace(D.estimator, plant_hz=0.0, actuator_tau_s=0.0)
+# check is the alignment in time and the gating, not the response model (so the plain filter:
+# no identification, no smoothing, each tested in test_identification.py).
+BASE = dataclasses.replace(
+    D.estimator, plant_hz=0.0, actuator_tau_s=0.0, identification=None, smooth_hz=0.0
+)
 
 
 def _run(est: TipEstimator, bias: np.ndarray, latency_s: float, t_end: float) -> None:
