@@ -221,7 +221,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="3 plants (0, 100, 200 g)")
     ap.add_argument("--seeds", help="comma-separated seeds (default: the printed list)")
-    ap.add_argument("--laws", default="ours,paper", help="of ours, ours-none, paper, nominal, defaults")
+    ap.add_argument(
+        "--laws", default="ours,paper", help="of ours, ours-none, paper, nominal, defaults"
+    )
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--json", help="write the rows and the misses to this file")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
