@@ -17,6 +17,8 @@ With ``--registration``, ``contiq calibrate registration`` is made on each plant
 first (the same seed and errors) and its result is the registration both laws assume.
 Off by default: measured, it made every plant worse (docs/results.md: the fit takes the
 model's own static error, millimetres at error scales 1-3, for registration).
+``--exact-registration`` gives the controllers their plant's true registration instead (no
+calibration could do better): what is left is the controller's own error.
 
 Laws (each spelled out here, so the table does not change with the defaults): ``ours``
 (the QP law with online identification, its nominal fallback and the smoothed correction,
@@ -136,6 +138,24 @@ def calibrate_one(plant: dict[str, Any]) -> dict[str, Any]:
     return {"seed": plant["seed"], **rep}
 
 
+def exact_one(plant: dict[str, Any]) -> dict[str, Any]:
+    """The plant's true registration (what a perfect calibration would find), to separate
+    the controller's own error from the registration's."""
+    from scipy.spatial.transform import Rotation
+
+    from service.config.build import simulated_robot
+
+    sc = load_scenario(SCENARIO, overrides(plant))
+    _, robot, _ = simulated_robot(sc)
+    T = robot.tracker_model.marker_from_base_true
+    return {
+        "seed": plant["seed"],
+        "marker_from_base_rotvec_rad": Rotation.from_matrix(T[:3, :3]).as_rotvec().tolist(),
+        "marker_from_base_mm": [float(v) for v in T[:3, 3]],
+        "exact": True,
+    }
+
+
 def run_one(job: tuple[dict[str, Any], str, dict[str, Any] | None]) -> dict[str, Any]:
     plant, law, reg = job
     sc = load_scenario(SCENARIO, overrides(plant) + registration_sets(reg) + LAW_SETS[law])
@@ -232,7 +252,14 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="`calibrate registration` on each plant first (default: the nominal registration)",
     )
+    ap.add_argument(
+        "--exact-registration",
+        action="store_true",
+        help="give each controller its plant's true registration (the controller's own error)",
+    )
     args = ap.parse_args(argv)
+    if args.registration and args.exact_registration:
+        ap.error("--registration and --exact-registration exclude each other")
     laws = [x.strip() for x in args.laws.split(",") if x.strip()]
     unknown = [x for x in laws if x not in LAW_SETS]
     if unknown:
@@ -261,6 +288,9 @@ def main(argv: list[str] | None = None) -> int:
             for reg in pool.map(calibrate_one, plants):
                 regs[reg["seed"]] = reg
                 print(json.dumps({"registration": reg}), flush=True)
+        if args.exact_registration:
+            for reg in map(exact_one, plants):
+                regs[reg["seed"]] = reg
         jobs = [(p, law, regs[p["seed"]]) for p in plants for law in laws]
         for row in pool.map(run_one, jobs):
             rows.append(row)
