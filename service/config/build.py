@@ -357,6 +357,7 @@ def estimator_params(sc: Scenario) -> EstimatorParams:
             fallback_cutoff_hz=e.fallback_cutoff_hz,
             smooth_hz=e.smooth_hz,
             fallback=e.id_fallback,
+            blend_s=e.id_blend_s,
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None

@@ -119,7 +119,9 @@ class EstimatorSection(_Section):
     then (or when it is lost) the fallback ``id_fallback``: "nominal" (the nominal
     ``plant_hz``/``plant_damping`` response, its lead and ``cutoff_hz``, as without
     identification) or "none" (the correction filter at ``fallback_cutoff_hz`` (Hz) against
-    the lagged model, no lead). ``id_*``: the filter's
+    the lagged model, no lead); with "nominal" the model in use moves between the nominal
+    and the trusted identified one through a first-order filter of ``id_blend_s`` (s).
+    ``id_*``: the filter's
     tracker noise ``id_noise_mm`` (mm RMS per axis), process noise per frame
     (``id_q_omega_rel`` relative, ``id_q_zeta``, ``id_q_delay_ms`` ms, ``id_q_offset_mm``
     mm, ``id_q_offset_rate_mm_s`` mm/s), initial spread (``id_p0_omega_rel``,
@@ -141,6 +143,7 @@ class EstimatorSection(_Section):
     identify: bool = True
     fallback_cutoff_hz: float = Field(0.5, gt=0.0, le=1000.0)
     id_fallback: Literal["nominal", "none"] = "nominal"
+    id_blend_s: float = Field(0.5, ge=0.0, le=600.0)
     smooth_hz: float = Field(20.0, ge=0.0, le=1000.0)
     id_noise_mm: float = Field(0.1, gt=0.0, le=10.0)
     id_q_omega_rel: float = Field(0.005, ge=0.0, le=1.0)

@@ -62,7 +62,10 @@ class EstimatorParams:
     ``fallback`` what the controller uses while the identified model is not trusted:
     "nominal" (the nominal response ``plant_hz``/``plant_damping``, its lead and
     ``cutoff_hz``, as without identification) or "none" (no lead, the correction filter at
-    ``fallback_cutoff_hz`` against the lagged model); ``smooth_hz`` the bandwidth of the
+    ``fallback_cutoff_hz`` against the lagged model); ``blend_s`` (s, "nominal" only): the
+    model in use moves toward the identified one (trusted) or the nominal one (not) through
+    a first-order filter of this time constant, so neither a switch of trust nor a swing of
+    the estimate is a step of the lead; ``smooth_hz`` the bandwidth of the
     critically damped second-order filter through which the correction reaches the
     estimate (0: none), so a tracker frame's step is not passed on as a step of the command.
 
@@ -79,6 +82,7 @@ class EstimatorParams:
     fallback_cutoff_hz: float
     smooth_hz: float
     fallback: str
+    blend_s: float
     history_s: float = 0.25
 
     def __post_init__(self) -> None:
@@ -86,7 +90,7 @@ class EstimatorParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"estimator.{name} must be a finite number > 0, got {v!r}")
-        for name in ("plant_hz", "actuator_tau_s", "smooth_hz"):
+        for name in ("plant_hz", "actuator_tau_s", "smooth_hz", "blend_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"estimator.{name} must be a finite number >= 0, got {v!r}")
@@ -125,8 +129,11 @@ class TipEstimator:
     # With identification: the identifier and the response it is fitted on.
     ident: TipIdentifier | None = None
     _resp: ResponseState | None = None
-    # The nominal response beside it (what the "nominal" fallback compares with).
-    _nom: ResponseState | None = None
+    # The response of the model in use beside it ("nominal" fallback: the nominal model
+    # blended toward the identified one while that is trusted), and that model (rad/s, ζ).
+    _ctl: ResponseState | None = None
+    _w_used: float = 0.0
+    _z_used: float = 0.0
     # The correction as the estimate uses it (smooth_hz > 0) and its rate.
     _c_smooth: list[float] | None = None
     _c_rate: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
@@ -140,6 +147,8 @@ class TipEstimator:
             self.ident = TipIdentifier(
                 idp, 2.0 * math.pi * self.params.plant_hz, self.params.plant_damping
             )
+        self._w_used = 2.0 * math.pi * self.params.plant_hz
+        self._z_used = self.params.plant_damping
 
     @property
     def trusted(self) -> bool:
@@ -152,18 +161,19 @@ class TipEstimator:
         else the nominal (without identification) or none, ω = 0 (the fallback)."""
         if self.ident is None:
             return 2.0 * math.pi * self.params.plant_hz, self.params.plant_damping
+        if self.params.fallback == "nominal":
+            return self._w_used, self._z_used
         if self.ident.trusted:
             return self.ident.omega, self.ident.zeta
-        if self.params.fallback == "nominal":
-            return 2.0 * math.pi * self.params.plant_hz, self.params.plant_damping
         return 0.0, 0.0
 
     def _ref_slice(self, trusted: bool) -> slice:
-        """Where in a history row the reference of the model in use is: the identified
-        response (trusted), the nominal response or the lagged model (the fallbacks)."""
-        if trusted:
-            return slice(3, 6)
-        return slice(18, 21) if self.params.fallback == "nominal" else slice(0, 3)
+        """Where in a history row the reference of the model in use is: the response of
+        the blended model ("nominal" fallback), else the identified response (trusted) or
+        the lagged model (the "none" fallback)."""
+        if self.params.fallback == "nominal":
+            return slice(18, 21)
+        return slice(3, 6) if trusted else slice(0, 3)
 
     def predicted(self, t_s: float, p_model_mm: Array) -> Array:
         """Advance the expected tip response to the model input up to ``t_s``."""
@@ -211,16 +221,22 @@ class TipEstimator:
         position and rate: 24 numbers)."""
         assert self.ident is not None
         prm = self.params
-        if self._resp is None or self._nom is None:
+        if self._resp is None or self._ctl is None:
             self._resp = ResponseState(uu, t_s)
-            self._nom = ResponseState(uu, t_s)
+            self._ctl = ResponseState(uu, t_s)
         else:
+            dt = max(t_s - self._ctl.t_s, 0.0)
             self._resp.advance(t_s, uu, prm.actuator_tau_s, self.ident.omega, self.ident.zeta)
-            self._nom.advance(
-                t_s, uu, prm.actuator_tau_s, 2.0 * math.pi * prm.plant_hz, prm.plant_damping
-            )
+            if self.ident.trusted:
+                w_to, z_to = self.ident.omega, self.ident.zeta
+            else:
+                w_to, z_to = 2.0 * math.pi * prm.plant_hz, prm.plant_damping
+            a = 1.0 - math.exp(-dt / prm.blend_s) if prm.blend_s > 0.0 else 1.0
+            self._w_used += a * (w_to - self._w_used)
+            self._z_used += a * (z_to - self._z_used)
+            self._ctl.advance(t_s, uu, prm.actuator_tau_s, self._w_used, self._z_used)
         row = self._resp.row(uu, prm.actuator_tau_s)
-        return np.array([*row, *self._nom.pos, *self._nom.vel])
+        return np.array([*row, *self._ctl.pos, *self._ctl.vel])
 
     def record_model(self, t_s: float, p_model_mm: Array) -> None:
         """Remember the (expected response to the) model tip at loop time ``t_s``; call once

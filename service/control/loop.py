@@ -751,7 +751,11 @@ class ServoLoop:
         """Give the controller the lead of the estimator's model in use (the identified
         response when trusted, none in the fallback), when it changed."""
         model = self.estimator.model_response()
-        if model == self._lead_of:
+        prev = self._lead_of
+        # The blended model moves a little every frame: follow it in steps of 0.5 %.
+        if prev is not None and all(
+            abs(a - b) <= 0.005 * abs(b) for a, b in zip(model, prev, strict=True)
+        ):
             return
         w, z = model
         if w > 0.0:

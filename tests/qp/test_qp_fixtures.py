@@ -212,7 +212,8 @@ def test_the_commanded_model_never_enters_a_forbidden_region(data, chi, dt, acce
     get in by more than 0.01 mm (exact forward kinematics): the rows are first-order, and
     the second-order term of each cycle, ½ χ̇ᵀ∇²p χ̇ dt², is accumulated by the margin
     ramp up to τ/dt times (τ = 50 ms); points that start inside never go deeper by more
-    than 0.03 mm (no ramp there takes the drift back). A fixture's margin_mm absorbs it (docs/fixtures.md)."""
+    than 0.03 mm (no ramp there takes the drift back). A fixture's margin_mm absorbs it
+    (docs/fixtures.md)."""
     f = data.draw(fixtures(chi))
     fs = FixtureSet(P, [f])
     target = k.tip_position_chi(P, chi) + np.array(data.draw(st.tuples(*[st.floats(-40, 40)] * 3)))

@@ -100,9 +100,16 @@ def test_the_fallback_filter_and_a_jump_reopen_the_identification() -> None:
     _drive(est, _cube_like, 2 * math.pi * 3.0, 0.15, 20.0)
     assert est.trusted
     assert est.ident is not None
+    used = est.model_response()
+    assert used[0] == pytest.approx(2 * math.pi * 3.0, rel=0.12)
     est.ident.reopen()
     assert not est.trusted and est.ident.excited_since_jump == 0
-    assert est.model_response() == NOMINAL
+    # The model in use does not step back to the nominal one: it blends there (blend_s).
+    assert est.model_response() == used
+    u = _cube_like(20.0)
+    for i in range(1, int(5 * PARAMS.blend_s / 0.002)):
+        est.record_model(20.0 + i * 0.002, u)
+    np.testing.assert_allclose(est.model_response(), NOMINAL, rtol=0.01)
     none = TipEstimator(dataclasses.replace(PARAMS, fallback="none"))
     assert none.model_response() == (0.0, 0.0)
 
