@@ -226,3 +226,36 @@ def free_minimiser(
         if not (v >= lower[row] and v <= upper[row]):
             return x, False
     return x, True
+
+
+@njit((MATRIX, VECTOR, VECTOR, MATRIX, VECTOR, VECTOR, VECTOR, VECTOR, F8), cache=True)
+def step_keeps_rows(
+    A_pos: FloatArray,
+    lower: FloatArray,
+    upper: FloatArray,
+    A_vel: FloatArray,
+    v_lower: FloatArray,
+    v_upper: FloatArray,
+    chi: FloatArray,
+    chi_dot: FloatArray,
+    dt_s: float,
+) -> bool:
+    """True when y = A_pos (χ + χ̇ dt), computed as A_pos χ + (A_pos χ̇) dt, is inside
+    [lower, upper] row by row and A_vel χ̇ inside [v_lower, v_upper]."""
+    n = chi.shape[0]
+    for r in range(A_pos.shape[0]):
+        y0 = 0.0
+        rate = 0.0
+        for j in range(n):
+            y0 += A_pos[r, j] * chi[j]
+            rate += A_pos[r, j] * chi_dot[j]
+        y1 = y0 + rate * dt_s
+        if not (y1 <= upper[r] and y1 >= lower[r]):
+            return False
+    for r in range(A_vel.shape[0]):
+        v = 0.0
+        for j in range(n):
+            v += A_vel[r, j] * chi_dot[j]
+        if not (v <= v_upper[r] and v >= v_lower[r]):
+            return False
+    return True

@@ -35,8 +35,9 @@ import numpy as np
 from numba import njit, types
 from numpy.typing import NDArray
 
-from kinematics.compiled import F8, MATRIX, VECTOR
-from qp.compiled import build_kernel, check_kernel, free_minimiser
+import kinematics
+from kinematics.compiled import _COEFFS, F8, MATRIX, VECTOR, tip_and_jacobian_kernel
+from qp.compiled import build_kernel, check_kernel, free_minimiser, step_keeps_rows
 from qp.dual_active_set import OK as DUAL_OK
 from qp.dual_active_set import STATUS_NAMES as DUAL_STATUS
 from qp.dual_active_set import solve_dual
@@ -230,6 +231,101 @@ def fused_kernel(
     return x, code
 
 
+# The whole step's packed buffers (``control_kernel``): ``fb`` (float64) holds the
+# constants and the outputs, ``ib`` (int64) the offsets into both, the integer constants,
+# the warm set and the per-call integer outputs. Two arrays instead of twelve: numba's
+# dispatch costs ~60-100 ns per array argument (measured: 12 arguments 1.27 µs, 6 0.42 µs).
+# Header of ``ib``: where each piece starts (and its size) in ``fb`` or ``ib``.
+(
+    _H_FC, _H_NFC, _H_ROWS, _H_NROWS, _H_BINV, _H_BR, _H_BW, _H_PA, _H_NP, _H_VA, _H_NV,
+    _H_COEF, _H_NCOEF, _H_OUT, _H_OF, _H_IC, _H_NIC, _H_BIDX, _H_STATE, _H_NSTATE, _H_GOV,
+    _H_ACT, _H_NACT, _H_LEN,
+) = range(24)  # fmt: skip
+# From ib[_H_ACT], ib[_H_NACT] codes of the active hard rows, in row order: 2 r + 1 for row
+# r's upper side, 2 r for its lower side (so naming them is one list lookup each).
+# ``fb`` starts with L1, Ln, L2, Lg and the motor matrix (6×6, row-major).
+_K_M = 4
+# The outputs in ``fb`` from ib[_H_OUT]: χ̇, χ + χ̇ dt, the motors of χ + χ̇ dt, the tip at
+# χ, ∂p/∂χ at χ (3×6, row-major).
+_OUT_CHI_DOT, _OUT_NEXT, _OUT_MOTORS, _OUT_TIP, _OUT_J, _OUT_LEN = 0, 6, 12, 18, 21, 39
+
+_FB = types.Array(types.float64, 1, "C")
+_IB = types.Array(types.int64, 1, "C")
+
+
+@njit(types.int64(VECTOR, VECTOR, VECTOR, F8, _FB, _IB), cache=True, error_model="numpy")
+def control_kernel(
+    chi: FloatArray,
+    xdot_ref: FloatArray,
+    chi_dot_prev: FloatArray,
+    dt: float,
+    fb: FloatArray,
+    ib: IntArray,
+) -> int:
+    """The whole control step in one call: FK and ∂p/∂χ at χ, then ``fused_kernel`` (build,
+    free minimiser, dual active set, check and repair), then χ + χ̇ dt, its motors and the
+    governor's verdict (``step_keeps_rows`` on the position and velocity rows: 1 when the
+    loop's governor would pass χ̇ unchanged). Outputs in ``fb`` (``_OUT_*``) and ``ib``;
+    returns the status code (``CODE_*``)."""
+    ib[_H_GOV] = 0
+    if not (chi.shape[0] == 6 and xdot_ref.shape[0] == 3 and chi_dot_prev.shape[0] == 6):
+        return CODE_BAD_SHAPE
+    nc = ib[_H_NCOEF]
+    coeffs = fb[ib[_H_COEF] : ib[_H_COEF] + 5 * nc].reshape((5, nc))
+    tip, J = tip_and_jacobian_kernel(fb[0], fb[1], fb[2], fb[3], chi, True, coeffs)
+    fc = fb[ib[_H_FC] : ib[_H_FC] + ib[_H_NFC]]
+    nr = ib[_H_NROWS]
+    rows = fb[ib[_H_ROWS] : ib[_H_ROWS] + 6 * nr].reshape((nr, 6))
+    br, bw = ib[_H_BR], ib[_H_BW]
+    binv = fb[ib[_H_BINV] : ib[_H_BINV] + br * bw].reshape((br, bw))
+    bidx = ib[ib[_H_BIDX] : ib[_H_BIDX] + br * bw].reshape((br, bw))
+    ic = ib[ib[_H_IC] : ib[_H_IC] + ib[_H_NIC]]
+    state = ib[ib[_H_STATE] : ib[_H_STATE] + ib[_H_NSTATE]]
+    of = fb[ib[_H_OF] : ib[_H_OF] + 2]
+    x, code = fused_kernel(J, xdot_ref, chi, chi_dot_prev, dt, fc, rows, binv, bidx, ic, state, of)
+    o = ib[_H_OUT]
+    # χ̇_prev may be the previous call's output (a view of fb): it has been read by now.
+    for i in range(6):
+        fb[o + _OUT_CHI_DOT + i] = x[i]
+        fb[o + _OUT_NEXT + i] = chi[i] + x[i] * dt  # as NumPy's chi + chi_dot * dt
+    for r in range(6):
+        acc = 0.0
+        for j in range(6):
+            acc += fb[_K_M + 6 * r + j] * fb[o + _OUT_NEXT + j]
+        fb[o + _OUT_MOTORS + r] = acc
+    for i in range(3):
+        fb[o + _OUT_TIP + i] = tip[i]
+        for j in range(6):
+            fb[o + _OUT_J + 6 * i + j] = J[i, j]
+    if code <= CODE_SCALED:
+        npos, nv = ib[_H_NP], ib[_H_NV]
+        pa, va = ib[_H_PA], ib[_H_VA]
+        keeps = step_keeps_rows(
+            fb[pa : pa + 6 * npos].reshape((npos, 6)),
+            fb[pa + 6 * npos : pa + 7 * npos],
+            fb[pa + 7 * npos : pa + 8 * npos],
+            fb[va : va + 6 * nv].reshape((nv, 6)),
+            fb[va + 6 * nv : va + 7 * nv],
+            fb[va + 7 * nv : va + 8 * nv],
+            chi,
+            x,
+            dt,
+        )
+        ib[_H_GOV] = 1 if keeps else 0
+    n_act = 0
+    if code == CODE_LIMITED or code == CODE_SCALED:
+        mh = ic[_MH]
+        side = 1 + 6 + _O_HEAD
+        a0 = ib[_H_ACT]
+        for r in range(mh):
+            v = state[side + r]
+            if v != 0:
+                ib[a0 + n_act] = 2 * r + (1 if v > 0 else 0)
+                n_act += 1
+    ib[_H_NACT] = n_act
+    return code
+
+
 class FusedStep:
     """The control step of one StepLimits and Weights as one compiled call (module doc).
 
@@ -237,10 +333,16 @@ class FusedStep:
     set is safe, only wasted work). Make a new one when the limits or weights change."""
 
     def __init__(
-        self, limits: StepLimits, weights: Weights, tol: float = 1e-11, max_iter: int = 200
+        self,
+        limits: StepLimits,
+        weights: Weights,
+        tol: float = 1e-11,
+        max_iter: int = 200,
+        params: kinematics.ManipulatorParams | None = None,
     ) -> None:
         self.limits = limits
         self.weights = weights
+        self.params = params
         lay = limits.layout
         mh, m = lay.mh, lay.m
         fc = np.concatenate(
@@ -270,10 +372,128 @@ class FusedStep:
         self._binv = _frozen(np.ascontiguousarray(lay.bound_inv, dtype=np.float64))
         self._bidx = _frozen(np.ascontiguousarray(lay.bound_idx, dtype=np.intp))
         self._ic = _frozen(ic)
-        self._state = np.zeros(1 + N_DOF + _O_HEAD + 2 * mh, dtype=np.int64)
-        self._of = np.zeros(2)
         self._mh = mh
         self._fallback: object | None = None
+        self._pack(params)
+        self._code = CODE_OK
+        self._ns = 0
+        self._inputs: tuple[FloatArray, FloatArray, FloatArray, float] | None = None
+
+    def _pack(self, params: kinematics.ManipulatorParams | None) -> None:
+        """The two buffers of ``control_kernel`` (layout beside it). Without ``params`` the
+        lengths and motor matrix are NaN and only ``solve`` (J given) is meaningful."""
+        if params is None:
+            kin = np.full(_K_M + 36, math.nan)
+        else:
+            lengths = [params.L1_mm, params.Ln_mm, params.L2_mm, params.Lg_mm]
+            kin = np.concatenate([lengths, kinematics.motor_matrix(params).ravel()])
+        pos, vel = self.limits.position, self.limits.velocity
+        f_parts = [
+            kin,
+            _COEFFS.ravel(),
+            self._fc,
+            self._rows.ravel(),
+            self._binv.ravel(),
+            np.ravel(pos.A), pos.lower, pos.upper,
+            np.ravel(vel.A), vel.lower, vel.upper,
+            np.zeros(2),  # of: the repair's factor, the raw answer's worst violation
+            np.zeros(_OUT_LEN),
+        ]  # fmt: skip
+        f_off = np.cumsum([0] + [len(a) for a in f_parts]).tolist()
+        fb = np.ascontiguousarray(np.concatenate(f_parts), dtype=np.float64)
+        n_state = 1 + N_DOF + _O_HEAD + 2 * self._mh
+        i_parts = [
+            np.zeros(_H_LEN), self._ic, self._bidx.ravel(), np.zeros(n_state), np.zeros(self._mh)
+        ]  # fmt: skip
+        i_off = np.cumsum([0] + [len(a) for a in i_parts]).tolist()
+        ib = np.ascontiguousarray(np.concatenate(i_parts), dtype=np.int64)
+        br, bw = self._binv.shape
+        head = {
+            _H_FC: f_off[2], _H_NFC: len(self._fc), _H_ROWS: f_off[3],
+            _H_NROWS: self._rows.shape[0], _H_BINV: f_off[4], _H_BR: br, _H_BW: bw,
+            _H_PA: f_off[5], _H_NP: len(pos.lower), _H_VA: f_off[8], _H_NV: len(vel.lower),
+            _H_COEF: f_off[1], _H_NCOEF: _COEFFS.shape[1], _H_OF: f_off[11],
+            _H_OUT: f_off[12], _H_IC: i_off[1], _H_NIC: len(self._ic), _H_BIDX: i_off[2],
+            _H_STATE: i_off[3], _H_NSTATE: n_state, _H_ACT: i_off[4],
+        }  # fmt: skip
+        for k, v in head.items():
+            ib[k] = v
+        self._fb, self._ib = fb, ib
+        # Views shared by ``solve`` and ``step``: one warm set, one set of outputs.
+        self._state = ib[i_off[3] : i_off[3] + n_state]
+        self._act = ib[i_off[4] : i_off[4] + self._mh]
+        lay = self.limits.layout
+        self._side_names = [
+            n for pair in zip(lay.lower_names, lay.upper_names, strict=True) for n in pair
+        ]
+        self._of = fb[f_off[11] : f_off[11] + 2]
+        o = f_off[12]
+        self.chi_dot: FloatArray = fb[o + _OUT_CHI_DOT : o + _OUT_CHI_DOT + 6]
+        """``step``'s χ̇ (a view, overwritten by the next call: copy what you keep)."""
+        self.chi_next: FloatArray = fb[o + _OUT_NEXT : o + _OUT_NEXT + 6]
+        """χ + χ̇ dt, computed as NumPy's ``chi + chi_dot * dt`` (the same bits)."""
+        self.motors: FloatArray = fb[o + _OUT_MOTORS : o + _OUT_MOTORS + 6]
+        """The motor setpoints of χ + χ̇ dt (the motor matrix as loops: ~1e-16 from NumPy's)."""
+        self.tip: FloatArray = fb[o + _OUT_TIP : o + _OUT_TIP + 3]
+        """The model tip at χ (mm)."""
+        self.jacobian: FloatArray = fb[o + _OUT_J : o + _OUT_J + 18].reshape(3, 6)
+        """∂p/∂χ at χ (3×6)."""
+
+    @property
+    def governed(self) -> bool:
+        """After ``step``: the governor's common case holds (χ + χ̇ dt keeps every position
+        row and χ̇ every velocity row, ``step_keeps_rows``), so it would pass χ̇ with α = 1."""
+        return bool(self._ib[_H_GOV])
+
+    def step(
+        self, chi: FloatArray, xdot_ref: FloatArray, chi_dot_prev: FloatArray, dt_s: float
+    ) -> int:
+        """The whole control step as one compiled call (``control_kernel``): FK and ∂p/∂χ
+        at χ, the QP step, χ + χ̇ dt, its motors and the governor's verdict. Returns the
+        status code (``CODE_*``; ``CODE_OK`` and ``CODE_LIMITED`` are the common cycles);
+        the outputs are the views ``chi_dot``, ``chi_next``, ``motors``, ``tip``,
+        ``jacobian`` and ``governed``. Nothing is allocated in Python: ``result()`` builds
+        the ``StepResult`` (names, reasons) only when asked. Above ``CODE_SCALED`` (invalid
+        input, the dual refused) the views hold zero velocity and the answer is
+        ``result()``'s (which then runs the reference path: DAQP, or the reason).
+        Needs the ``params`` of the constructor."""
+        if self.params is None:
+            raise RuntimeError("FusedStep.step needs the params of the constructor")
+        t0 = time.perf_counter_ns()
+        try:
+            code: int = control_kernel(chi, xdot_ref, chi_dot_prev, dt_s, self._fb, self._ib)
+        except (TypeError, ValueError):  # not float64 arrays / not a number: no dispatch
+            code = CODE_BAD_SHAPE
+        self._ns = time.perf_counter_ns() - t0
+        self._code = code
+        self._inputs = (chi, xdot_ref, chi_dot_prev, dt_s)
+        return code
+
+    def result(self) -> StepResult:
+        """The last ``step``'s ``StepResult``, as ``solve`` would give it for the same
+        input with J the model's (solve_us: the compiled call's time; a cycle that needs
+        the reference path, invalid input or a fallback, solves there now)."""
+        assert self._inputs is not None and self.params is not None, "result() before step()"
+        chi, xdot_ref, prev, dt_s = self._inputs
+        code = self._code
+        x = self.chi_dot.copy()
+        st = self._state
+        t0 = time.perf_counter_ns() - self._ns
+        if code <= CODE_LIMITED and not st[1 + N_DOF + _O_BRAKE]:
+            # The common cycles: nothing repaired, no braking; the active rows (if any) are
+            # named from the kernel's compact list, one lookup each.
+            it = int(st[1 + N_DOF + _O_IT])
+            names = self._side_names
+            active = tuple([names[c] for c in self._act[: self._ib[_H_NACT]].tolist()])
+            return StepResult(x, STATUS_OF_CODE[code], active, (), it, 0.0, self._ns * 1e-3)
+        J: FloatArray = self.jacobian.copy()
+        if code in (CODE_INVALID, CODE_BAD_SHAPE):
+            try:
+                _, J = kinematics.tip_and_position_jacobian_chi(self.params, chi)
+            except (TypeError, ValueError) as exc:
+                return _zero(Status.INVALID, str(exc), t0)
+            x = np.zeros(N_DOF)
+        return self._slow(code, x, J, xdot_ref, chi, prev, dt_s, t0)
 
     def solve(
         self,

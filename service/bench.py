@@ -27,7 +27,7 @@ import kinematics
 import qp
 from kinematics.forward import tip_and_position_jacobian_chi
 from qp.fixtures import PULL_WEIGHT, Fixture, FixtureSet, clip_scale
-from qp.fused import FusedStep
+from qp.fused import CODE_OK, FusedStep
 
 FloatArray = NDArray[np.float64]
 
@@ -230,8 +230,9 @@ def _time_interleaved(
     methods: dict[str, Any], states: Sequence[StepState], params: kinematics.ManipulatorParams
 ) -> dict[str, dict[str, float]]:
     """Each state runs every method (FK and the method inside it, then the motor map of
-    χ + χ̇ dt), in an order that rotates, so drift and noise fall on all alike; per method
-    p50, p99, max (µs) and the p50's ratio to ``bare_pinv``'s."""
+    χ + χ̇ dt, unless the method returns None: it made the setpoints itself), in an order
+    that rotates, so drift and noise fall on all alike; per method p50, p99, max (µs) and
+    the p50's ratio to ``bare_pinv``'s."""
     names = list(methods)
     times: dict[str, list[float]] = {n: [] for n in names}
     gc.collect()
@@ -239,7 +240,8 @@ def _time_interleaved(
         for n in names[i % len(names) :] + names[: i % len(names)]:
             t0 = time.perf_counter_ns()
             chi_dot = methods[n](st)
-            kinematics.motors_from_chi(params, st.chi + chi_dot * CYCLE_S)
+            if chi_dot is not None:  # None: the method made its motor setpoints itself
+                kinematics.motors_from_chi(params, st.chi + chi_dot * CYCLE_S)
             times[n].append((time.perf_counter_ns() - t0) * 1e-3)
     floor = float(np.percentile(times["bare_pinv"], 50))
     return {
@@ -264,12 +266,15 @@ def run_qp_bench(
     0, 1, 3 and 6 active rows. Methods: ``bare_pinv`` (eq. 11 in NumPy: the floor, no
     limits), ``qp+pinv`` (the QP build, then the pseudoinverse backend), ``pink_mink``
     (the NumPy reference build and a fresh qpsolvers DAQP call), each QP backend of
-    ``backends`` (persistent solver), and ``fused`` (``qp.fused.FusedStep``: build, dual
-    active set and check as one compiled call, warm-started across the states of a
-    case), and ``fk+map`` (the FK and the motor map alone, what every method's time
-    includes besides its own work). JSON of ``contiq bench qp --json``:
-    {"cycles", "default", "cases": {"0": {"n", "methods": {NAME: {"p50", "p99", "max",
-    "ratio_p50_to_bare_pinv"}}}}} (µs)."""
+    ``backends`` (persistent solver), ``fused_split`` (``qp.fused.FusedStep.solve``: the
+    FK in its own call, then build, dual active set and check as one compiled call, then
+    the NumPy motor map), ``fused`` (``FusedStep.step``, the default controller's path:
+    FK and ∂p/∂χ, build, dual active set, check, χ + χ̇ dt, its motors and the governor's
+    verdict as one compiled call, and the ``StepResult`` only on a cycle that is not OK;
+    both warm-started across the states of a case), and ``fk+map`` (the FK and the motor
+    map alone, what every method's time includes besides its own work). JSON of
+    ``contiq bench qp --json``: {"cycles", "default", "cases": {"0": {"n", "methods":
+    {NAME: {"p50", "p99", "max", "ratio_p50_to_bare_pinv"}}}}} (µs)."""
     if cycles < 1:
         raise ValueError(f"cycles must be >= 1, got {cycles!r}")
     params = kinematics.ManipulatorParams()
@@ -302,11 +307,19 @@ def run_qp_bench(
 
         return step
 
-    fused_step = FusedStep(limits, weights)
+    split_step = FusedStep(limits, weights)
 
-    def fused(st: StepState) -> FloatArray:
+    def fused_split(st: StepState) -> FloatArray:
         _, J = tip_and_position_jacobian_chi(params, st.chi)
-        return fused_step.solve(J, st.xdot_ref_mm_s, st.chi, st.chi_dot_prev, CYCLE_S).chi_dot
+        return split_step.solve(J, st.xdot_ref_mm_s, st.chi, st.chi_dot_prev, CYCLE_S).chi_dot
+
+    one_step = FusedStep(limits, weights, params=params)
+
+    def fused(st: StepState) -> None:
+        # The whole step, FK and motor map included, in one call; the StepResult only
+        # where the loop needs one (a row active or anything but OK: names, reasons).
+        if one_step.step(st.chi, st.xdot_ref_mm_s, st.chi_dot_prev, CYCLE_S) != CODE_OK:
+            one_step.result()
 
     zero6 = np.zeros(6)
 
@@ -316,6 +329,7 @@ def run_qp_bench(
 
     methods: dict[str, Any] = {"bare_pinv": bare, "qp+pinv": qp_pinv, "pink_mink": pink}
     methods |= {name: backend(sv) for name, sv in solvers.items()}
+    methods["fused_split"] = fused_split
     methods["fused"] = fused
     methods["fk+map"] = fk_only
     out: dict[str, Any] = {"cycles": cycles, "default": qp.DEFAULT_SOLVER, "cases": {}}

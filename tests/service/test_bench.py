@@ -45,7 +45,7 @@ def test_the_report_has_every_method_in_every_case() -> None:
     assert set(res["cases"]) == {str(k) for k in ACTIVE_CASES}
     for case in res["cases"].values():
         assert case["n"] == 10
-        names = {"bare_pinv", "qp+pinv", "pink_mink", "daqp", "fused", "fk+map"}
+        names = {"bare_pinv", "qp+pinv", "pink_mink", "daqp", "fused_split", "fused", "fk+map"}
         assert set(case["methods"]) == names
         assert case["methods"]["bare_pinv"]["ratio_p50_to_bare_pinv"] == 1.0
     assert "6 active rows" in format_qp_bench(res)
