@@ -21,6 +21,18 @@ reference's 22 + 5 + 6 across three calls. Row names, the ``Problem`` and the re
 message are built in Python only when a row is active, the answer was repaired, or the
 input was invalid: the common cycle allocates nothing but χ̇ and the result.
 
+``FusedStep(limits, weights, params=params).step(chi, xdot_ref, chi_dot_prev, dt_s)`` is the
+whole control step as one call (``control_kernel``, six arguments): the FK and ∂p/∂χ at χ
+(``kinematics.compiled.tip_and_jacobian_kernel``, the same compiled code as
+``kinematics.tip_and_position_jacobian_chi``: the same bits), everything above, then
+χ + χ̇ dt, its motor setpoints and the governor's verdict (``qp.compiled.step_keeps_rows``,
+the loop governor's own fast test). The constants and the outputs are two preallocated
+buffers (float64 and int64); the outputs are views (``chi_dot``, ``chi_next``, ``motors``,
+``tip``, ``jacobian``, ``governed``) and ``result()`` builds the ``StepResult`` only when
+asked, the active rows named from a compact list the kernel writes. With ``J=`` given
+(``control_kernel_j``) the FK is skipped: the loop passes the Jacobian of its own model.
+tests/qp/test_fused_step.py holds it to the separate calls bit for bit.
+
 Why: issue 22 measured the step at 34 µs with no active row, most of it Python and numba
 dispatch around 2 µs of arithmetic. The fixtures' rows (``qp.append_rows``) change shape
 every cycle and stay on the reference path (the controller routes them there).
@@ -253,8 +265,9 @@ _FB = types.Array(types.float64, 1, "C")
 _IB = types.Array(types.int64, 1, "C")
 
 
-@njit(types.int64(VECTOR, VECTOR, VECTOR, F8, _FB, _IB), cache=True, error_model="numpy")
-def control_kernel(
+@njit(cache=True, error_model="numpy", inline="always")
+def _step_given_j(
+    J: FloatArray,
     chi: FloatArray,
     xdot_ref: FloatArray,
     chi_dot_prev: FloatArray,
@@ -262,17 +275,7 @@ def control_kernel(
     fb: FloatArray,
     ib: IntArray,
 ) -> int:
-    """The whole control step in one call: FK and ∂p/∂χ at χ, then ``fused_kernel`` (build,
-    free minimiser, dual active set, check and repair), then χ + χ̇ dt, its motors and the
-    governor's verdict (``step_keeps_rows`` on the position and velocity rows: 1 when the
-    loop's governor would pass χ̇ unchanged). Outputs in ``fb`` (``_OUT_*``) and ``ib``;
-    returns the status code (``CODE_*``)."""
-    ib[_H_GOV] = 0
-    if not (chi.shape[0] == 6 and xdot_ref.shape[0] == 3 and chi_dot_prev.shape[0] == 6):
-        return CODE_BAD_SHAPE
-    nc = ib[_H_NCOEF]
-    coeffs = fb[ib[_H_COEF] : ib[_H_COEF] + 5 * nc].reshape((5, nc))
-    tip, J = tip_and_jacobian_kernel(fb[0], fb[1], fb[2], fb[3], chi, True, coeffs)
+    """Everything of the step after the FK (``control_kernel``), shapes already checked."""
     fc = fb[ib[_H_FC] : ib[_H_FC] + ib[_H_NFC]]
     nr = ib[_H_NROWS]
     rows = fb[ib[_H_ROWS] : ib[_H_ROWS] + 6 * nr].reshape((nr, 6))
@@ -294,7 +297,6 @@ def control_kernel(
             acc += fb[_K_M + 6 * r + j] * fb[o + _OUT_NEXT + j]
         fb[o + _OUT_MOTORS + r] = acc
     for i in range(3):
-        fb[o + _OUT_TIP + i] = tip[i]
         for j in range(6):
             fb[o + _OUT_J + 6 * i + j] = J[i, j]
     if code <= CODE_SCALED:
@@ -324,6 +326,58 @@ def control_kernel(
                 n_act += 1
     ib[_H_NACT] = n_act
     return code
+
+
+@njit(types.int64(VECTOR, VECTOR, VECTOR, F8, _FB, _IB), cache=True, error_model="numpy")
+def control_kernel(
+    chi: FloatArray,
+    xdot_ref: FloatArray,
+    chi_dot_prev: FloatArray,
+    dt: float,
+    fb: FloatArray,
+    ib: IntArray,
+) -> int:
+    """The whole control step in one call: FK and ∂p/∂χ at χ, then ``fused_kernel`` (build,
+    free minimiser, dual active set, check and repair), then χ + χ̇ dt, its motors and the
+    governor's verdict (``step_keeps_rows`` on the position and velocity rows: 1 when the
+    loop's governor would pass χ̇ unchanged). Outputs in ``fb`` (``_OUT_*``) and ``ib``;
+    returns the status code (``CODE_*``)."""
+    ib[_H_GOV] = 0
+    ib[_H_NACT] = 0
+    if not (chi.shape[0] == 6 and xdot_ref.shape[0] == 3 and chi_dot_prev.shape[0] == 6):
+        return CODE_BAD_SHAPE
+    nc = ib[_H_NCOEF]
+    coeffs = fb[ib[_H_COEF] : ib[_H_COEF] + 5 * nc].reshape((5, nc))
+    tip, J = tip_and_jacobian_kernel(fb[0], fb[1], fb[2], fb[3], chi, True, coeffs)
+    o = ib[_H_OUT]
+    for i in range(3):
+        fb[o + _OUT_TIP + i] = tip[i]
+    return _step_given_j(J, chi, xdot_ref, chi_dot_prev, dt, fb, ib)
+
+
+@njit(types.int64(MATRIX, VECTOR, VECTOR, VECTOR, F8, _FB, _IB), cache=True, error_model="numpy")
+def control_kernel_j(
+    J: FloatArray,
+    chi: FloatArray,
+    xdot_ref: FloatArray,
+    chi_dot_prev: FloatArray,
+    dt: float,
+    fb: FloatArray,
+    ib: IntArray,
+) -> int:
+    """``control_kernel`` with ∂p/∂χ given (the loop has it from its own FK, whose model
+    may be another than this step's ``params``): the tip output is left as it was."""
+    ib[_H_GOV] = 0
+    ib[_H_NACT] = 0
+    if not (
+        chi.shape[0] == 6
+        and xdot_ref.shape[0] == 3
+        and chi_dot_prev.shape[0] == 6
+        and J.shape[0] == 3
+        and J.shape[1] == 6
+    ):
+        return CODE_BAD_SHAPE
+    return _step_given_j(J, chi, xdot_ref, chi_dot_prev, dt, fb, ib)
 
 
 class FusedStep:
@@ -377,7 +431,8 @@ class FusedStep:
         self._pack(params)
         self._code = CODE_OK
         self._ns = 0
-        self._inputs: tuple[FloatArray, FloatArray, FloatArray, float] | None = None
+        self._inputs: tuple[FloatArray, FloatArray, FloatArray, float, FloatArray | None] | None
+        self._inputs = None
 
     def _pack(self, params: kinematics.ManipulatorParams | None) -> None:
         """The two buffers of ``control_kernel`` (layout beside it). Without ``params`` the
@@ -446,7 +501,12 @@ class FusedStep:
         return bool(self._ib[_H_GOV])
 
     def step(
-        self, chi: FloatArray, xdot_ref: FloatArray, chi_dot_prev: FloatArray, dt_s: float
+        self,
+        chi: FloatArray,
+        xdot_ref: FloatArray,
+        chi_dot_prev: FloatArray,
+        dt_s: float,
+        J: FloatArray | None = None,
     ) -> int:
         """The whole control step as one compiled call (``control_kernel``): FK and ∂p/∂χ
         at χ, the QP step, χ + χ̇ dt, its motors and the governor's verdict. Returns the
@@ -456,17 +516,21 @@ class FusedStep:
         the ``StepResult`` (names, reasons) only when asked. Above ``CODE_SCALED`` (invalid
         input, the dual refused) the views hold zero velocity and the answer is
         ``result()``'s (which then runs the reference path: DAQP, or the reason).
-        Needs the ``params`` of the constructor."""
+        Needs the ``params`` of the constructor. With ``J`` given (3×6) the FK is not run:
+        the call uses that ∂p/∂χ (the loop's, from its own model) and ``tip`` is stale."""
         if self.params is None:
             raise RuntimeError("FusedStep.step needs the params of the constructor")
         t0 = time.perf_counter_ns()
         try:
-            code: int = control_kernel(chi, xdot_ref, chi_dot_prev, dt_s, self._fb, self._ib)
+            if J is None:
+                code: int = control_kernel(chi, xdot_ref, chi_dot_prev, dt_s, self._fb, self._ib)
+            else:
+                code = control_kernel_j(J, chi, xdot_ref, chi_dot_prev, dt_s, self._fb, self._ib)
         except (TypeError, ValueError):  # not float64 arrays / not a number: no dispatch
             code = CODE_BAD_SHAPE
         self._ns = time.perf_counter_ns() - t0
         self._code = code
-        self._inputs = (chi, xdot_ref, chi_dot_prev, dt_s)
+        self._inputs = (chi, xdot_ref, chi_dot_prev, dt_s, J)
         return code
 
     def result(self) -> StepResult:
@@ -474,7 +538,7 @@ class FusedStep:
         input with J the model's (solve_us: the compiled call's time; a cycle that needs
         the reference path, invalid input or a fallback, solves there now)."""
         assert self._inputs is not None and self.params is not None, "result() before step()"
-        chi, xdot_ref, prev, dt_s = self._inputs
+        chi, xdot_ref, prev, dt_s, J_in = self._inputs
         code = self._code
         x = self.chi_dot.copy()
         st = self._state
@@ -488,11 +552,14 @@ class FusedStep:
             return StepResult(x, STATUS_OF_CODE[code], active, (), it, 0.0, self._ns * 1e-3)
         J: FloatArray = self.jacobian.copy()
         if code in (CODE_INVALID, CODE_BAD_SHAPE):
-            try:
-                _, J = kinematics.tip_and_position_jacobian_chi(self.params, chi)
-            except (TypeError, ValueError) as exc:
-                return _zero(Status.INVALID, str(exc), t0)
             x = np.zeros(N_DOF)
+            if J_in is not None:
+                J = J_in
+            else:
+                try:
+                    _, J = kinematics.tip_and_position_jacobian_chi(self.params, chi)
+                except (TypeError, ValueError) as exc:
+                    return _zero(Status.INVALID, str(exc), t0)
         return self._slow(code, x, J, xdot_ref, chi, prev, dt_s, t0)
 
     def solve(

@@ -50,6 +50,11 @@ class ControlInput(NamedTuple):
 
 
 class ControlOutput(NamedTuple):
+    """One step's answer. ``governed``: the controller has checked that χ + χ̇ dt keeps
+    every position row and χ̇ every velocity row of the rows it was given (the governor's
+    own fast test, ``step_keeps_rows``), so the loop's governor would pass χ̇ unchanged
+    and need not run (False: not checked; the governor decides)."""
+
     chi_dot: Array
     xdot_ref_mm_s: Array
     status: str
@@ -58,6 +63,7 @@ class ControlOutput(NamedTuple):
     build_us: float = 0.0
     solve_us: float = 0.0
     reason: str = ""
+    governed: bool = False
 
 
 class Controller(Protocol):
@@ -358,19 +364,22 @@ class QPController:
             f = law.max_correction_mm_s / n
             fb = [x * f for x in fb]
         xdot_ref = np.array([v_ref[i] + fb[i] for i in range(3)])
-        J = inp.jacobian_chi
-        if J is None:
-            J = kinematics.position_jacobian_chi(self.params, inp.chi)
         limits = self._step_limits(inp.position, inp.velocity)
         if self._fused_on and self._fixtures is None:
             fs = self._fused
             if fs is None or fs.limits is not limits or fs.weights is not self.weights:
-                fs = self._fused = FusedStep(limits, self.weights)
-            r = fs.solve(J, xdot_ref, inp.chi, inp.chi_dot_prev, inp.dt_s)
+                fs = self._fused = FusedStep(limits, self.weights, params=self.params)
+            # One compiled call (the FK inside it unless the loop has J already); the
+            # governor's verdict comes back with it, so the loop need not check again.
+            fs.step(inp.chi, xdot_ref, inp.chi_dot_prev, inp.dt_s, inp.jacobian_chi)
+            r = fs.result()
             return ControlOutput(
                 r.chi_dot, xdot_ref, r.status.name, r.active, r.iterations, 0.0, r.solve_us,
-                r.reason,
+                r.reason, fs.governed,
             )  # fmt: skip
+        J = inp.jacobian_chi
+        if J is None:
+            J = kinematics.position_jacobian_chi(self.params, inp.chi)
         problem = qp.build(J, xdot_ref, inp.chi, inp.chi_dot_prev, inp.dt_s, limits, self.weights)
         if self._fixtures is not None and problem.valid:
             inv_tau = 1.0 / max(limits.margin_time_s, inp.dt_s)

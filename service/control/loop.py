@@ -39,6 +39,7 @@ from service.control.estimator import EstimatorParams, TipEstimator
 from service.control.identification import lead_terms
 from service.control.safety import (
     LATE_FRAMES_TO_ESCALATE,
+    Governed,
     HoldMonitor,
     OverrunMonitor,
     RunawayMonitor,
@@ -641,7 +642,8 @@ class ServoLoop:
                 )
             except Exception as exc:  # a controller bug must hold the robot, not crash it
                 out = ControlOutput(np.zeros(6), np.zeros(3), "ERROR", reason=str(exc))
-            if first_non_finite(chi_dot=out.chi_dot) is not None:
+            # A governed χ̇ has passed the governor's comparisons, which no NaN passes.
+            if not out.governed and first_non_finite(chi_dot=out.chi_dot) is not None:
                 out = ControlOutput(np.zeros(6), out.xdot_ref_mm_s, "INVALID", reason="non-finite")
             if out.status in ("ERROR", "INVALID", "INFEASIBLE"):
                 # One failed step is held (zero velocity); a run of them is a controller
@@ -665,7 +667,12 @@ class ServoLoop:
         if self.state.state is OperatingState.ENABLED:
             self.stats.enabled_cycles += 1
             self.stats.enabled_status[out.status] += 1
-        g = govern(self.chi, out.chi_dot, dt, self.position_rows, self.velocity_rows)
+        # The fused step ran the governor's fast test on these rows inside its one call
+        # (ControlOutput.governed): govern would return exactly this.
+        if out.governed:
+            g = Governed(out.chi_dot, 1.0, None)
+        else:
+            g = govern(self.chi, out.chi_dot, dt, self.position_rows, self.velocity_rows)
         self._watch_position_limits(out, g.limiting, t)
         chi_prev = self.chi
         self.chi = self.chi + g.chi_dot * dt

@@ -112,11 +112,28 @@ def _check_one(
     return res
 
 
+def _check_given_j(withj: FusedStep, chi: np.ndarray, xdot: np.ndarray, prev: np.ndarray) -> None:
+    """The J-given variant (the loop's) against solve on the same J, another J than the
+    model's included (the FK is not run)."""
+    _, J = kinematics.tip_and_position_jacobian_chi(PARAMS, chi)
+    for Jx in (J, 1.01 * J):
+        split = FusedStep(withj.limits, withj.weights)
+        split._state[:] = withj._state  # the same warm set
+        code = withj.step(chi, xdot, prev, DT_S, J=Jx)
+        res, ref = withj.result(), split.solve(Jx, xdot, chi, prev, DT_S)
+        assert res[1:5] == ref[1:5] and res.reason == ref.reason
+        assert np.array_equal(res.chi_dot, ref.chi_dot)
+        if code <= CODE_SCALED:
+            assert np.array_equal(withj.chi_dot, ref.chi_dot)
+            assert np.array_equal(withj.jacobian, Jx)
+
+
 @pytest.mark.parametrize("accel", [False, True])
 def test_one_call_matches_the_separate_calls_with_every_kind_of_row_active(accel: bool) -> None:
     rng = np.random.default_rng(220 + accel)
     lim, w = _limits(accel), _weights()
     one, split, dual = FusedStep(lim, w, params=PARAMS), FusedStep(lim, w), DualSolver()
+    withj = FusedStep(lim, w, params=PARAMS)
     kinds: set[str] = set()
     codes: set[qp.Status] = set()
     governed = 0
@@ -130,6 +147,8 @@ def test_one_call_matches_the_separate_calls_with_every_kind_of_row_active(accel
             xdot = rng.normal(size=3) * 10 ** rng.uniform(-2, -0.5)
             prev = np.zeros(6)
         res = _check_one(one, split, dual, chi, xdot, prev)
+        if i % 5 == 0:
+            _check_given_j(withj, chi, xdot, prev)
         codes.add(res.status)
         governed += one.governed
         kinds |= {n.split(":")[0] + ":" + n.split(":")[1].split("_")[0] for n in res.active}
@@ -195,6 +214,7 @@ def test_non_finite_input_gives_invalid_and_zero_velocity(field: str, bad: float
 @pytest.mark.parametrize(
     ("field", "value"),
     [
+        ("J", np.zeros((3, 5))),
         ("xdot_ref", np.zeros(4)),
         ("chi", np.zeros(5)),
         ("chi", [0.0, 60.0, 0.0, 0.0, 0.0, 0.0]),
@@ -216,6 +236,10 @@ def test_malformed_input_gives_what_solve_gives(field: str, value: object) -> No
     args[field] = value
     one.step(**args)  # type: ignore[arg-type]
     res = one.result()
+    if field == "J":  # the J-given variant: the reference build names it
+        ref = split.solve(**args)  # type: ignore[arg-type]
+        assert res.status is qp.Status.INVALID and res.reason == ref.reason
+        return
     try:
         _, J = kinematics.tip_and_position_jacobian_chi(PARAMS, args["chi"])  # type: ignore[arg-type]
     except (TypeError, ValueError) as exc:  # a χ the FK refuses: its reason
