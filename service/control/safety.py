@@ -153,12 +153,25 @@ def violations(
     return out
 
 
+_F8 = np.dtype(np.float64)  # a singleton: an identity test is the cheap dtype test
+
+
 def first_non_finite(**values: object) -> str | None:
     """The name of the first argument holding a NaN or inf (arrays or numbers), or None."""
-    arrays = [(name, np.asarray(v, dtype=float)) for name, v in values.items() if v is not None]
     # NaN/inf propagate into one sum over everything (of plain floats: cheaper than numpy's
     # reductions for the loop's 3- and 6-vectors); only a finite overflow or a bad value
-    # needs the per-argument test.
+    # needs the per-argument test. The loop's own float64 vectors are summed as they are
+    # (no conversion: 0.9 µs for four of them where converting each first took 7 µs).
+    total = 0.0
+    for v in values.values():
+        if type(v) is np.ndarray and v.dtype is _F8 and v.ndim == 1:
+            total += sum(v.tolist())
+        elif v is not None:
+            total = math.nan  # anything else: the exact test below
+            break
+    if math.isfinite(total):
+        return None
+    arrays = [(name, np.asarray(v, dtype=float)) for name, v in values.items() if v is not None]
     if math.isfinite(sum(sum(a.ravel().tolist()) for _, a in arrays)):
         return None
     for name, arr in arrays:
