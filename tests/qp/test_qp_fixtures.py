@@ -68,6 +68,38 @@ def fx(
     return Fixture(name, kind, side, points, margin, n_sides, ramp_s, **kw)  # type: ignore[arg-type]
 
 
+def _dual_agrees(res: qp.StepResult, problem: qp.Problem) -> None:
+    """The compiled dual active set solves the same problem (fixture rows included) to the
+    same point as DAQP, when DAQP solved that problem: not its widened retry (another
+    problem), nor its fallback.
+
+    When DAQP refuses the problem (reason "daqp exitflag …": a degenerate vertex of many
+    fixture rows, which it calls infeasible even widened), the fallback's answer (OSQP's
+    iterate refined by ``refine_active_set``, that refinement from zero, or a repaired
+    iterate) is feasible but not certified optimal: at the vertex of
+    ``test_a_degenerate_vertex_of_fixture_rows_is_solved_to_its_kkt_point`` the refinement
+    took a dependent row into a full working set and stopped 0.01 rad/s short in χ̇₄, at a
+    cost 0.031 above the minimiser, which the dual found (a KKT point, checked there). The
+    minimiser is unique (P positive definite), so the argmin is not compared then: the
+    dual's point must meet every row and cost no more than the fallback's."""
+    if res.status is qp.Status.SCALED or "widened" in res.reason:
+        return
+    dual = DUAL.solve(problem)
+    assert dual.status in (qp.Status.OK, qp.Status.LIMITED), dual.reason
+    scale = max(1.0, float(np.abs(res.chi_dot).max()))
+    if "daqp exitflag" not in res.reason:
+        np.testing.assert_allclose(dual.chi_dot, res.chi_dot, rtol=0, atol=1e-6 * scale)
+        return
+    assert not qp.violated_rows(problem, dual.chi_dot)
+
+    def cost(x: np.ndarray) -> float:
+        return float(0.5 * x @ problem.P @ x + problem.q @ x)
+
+    # The argmin comparison's tolerance, carried to the cost to first order.
+    slack = 1e-6 * scale * float(np.abs(problem.P @ res.chi_dot + problem.q).sum())
+    assert cost(dual.chi_dot) <= cost(res.chi_dot) + slack, (dual.chi_dot, res.chi_dot)
+
+
 def box(name: str, side: str, points: object, c: object, h: object, margin: float) -> Fixture:
     return Fixture.box(name, side, points, c, h, margin, None)  # type: ignore[arg-type]
 
@@ -171,13 +203,7 @@ def test_one_step_meets_every_fixture_row_and_names_the_binding_one(data, chi, d
         accel,
     )
     assert not qp.violated_rows(problem, res.chi_dot)
-    # The compiled dual active set solves the same problem (fixture rows included) to the
-    # same point, when DAQP solved that problem (not its widened retry, nor a repair).
-    if res.status is not qp.Status.SCALED and "widened" not in res.reason:
-        dual = DUAL.solve(problem)
-        assert dual.status in (qp.Status.OK, qp.Status.LIMITED), dual.reason
-        scale = max(1.0, float(np.abs(res.chi_dot).max()))
-        np.testing.assert_allclose(dual.chi_dot, res.chi_dot, rtol=0, atol=1e-6 * scale)
+    _dual_agrees(res, problem)
     m = problem.extra_rows
     G, up = problem.hard_A[-m:], problem.hard_upper[-m:]
     assert (G @ res.chi_dot <= up + problem.hard_tol[-m:]).all()
@@ -457,3 +483,44 @@ def test_tube_keeps_the_model_tip_within_the_radius_along_a_line() -> None:
     assert worst <= 0.5 + 1e-3
     along = float((k.tip_position_chi(P, c) - tip) @ d)
     assert along > 25.0  # along-path motion is free
+
+
+def test_the_dual_solves_a_degenerate_vertex_daqp_refuses() -> None:
+    """The Hypothesis example that compared the dual's point with DAQP's fallback's: a
+    forbidden box over all 21 body points, segment 2 straight. The rows of the segment-1
+    points act on χ̇₀, χ̇₂, χ̇₃ only and four rows are tight there together; DAQP calls it
+    infeasible, the fallback stops at a feasible point 0.01 rad/s off in χ̇₄, and the dual
+    finds the minimiser (lower cost)."""
+    f = Fixture(
+        "f",
+        "polytope",
+        "forbidden",
+        "backbone",
+        0.0,
+        8,
+        None,
+        normals=(
+            (1.0, 0.0, 0.0),
+            (-1.0, 0.0, 0.0),
+            (0.0, 1.0, 0.0),
+            (0.0, -1.0, 0.0),
+            (0.0, 0.0, 1.0),
+            (0.0, 0.0, -1.0),
+        ),
+        offsets_mm=(
+            5.307772828359796,
+            2.692227171640204,
+            -15.441453848201991,
+            21.44145384820199,
+            133.44321575747995,
+            -121.44321575747995,
+        ),
+    )
+    chi = np.array([-1.0, 40.0, 0.3290934607088898, 0.17978457697657613, 0.0, 0.0])
+    res, problem = _step(
+        FixtureSet(P, [f]), chi, np.zeros(6), np.array([1.0, 0.0, 3.0]), 1e-3, True
+    )
+    assert not qp.violated_rows(problem, res.chi_dot)
+    _dual_agrees(res, problem)
+    dual = DUAL.solve(problem)
+    np.testing.assert_allclose(dual.chi_dot[4], -0.011989427986, atol=1e-9)
