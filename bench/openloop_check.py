@@ -10,6 +10,11 @@ motion. Compare the plant's true tip with the target.
 
     .venv/bin/python bench/openloop_check.py              # 0 g and 100 g, seed 0
     .venv/bin/python bench/openloop_check.py --seeds 0 1 2 --load 0 100
+
+After the per-run JSON lines it compares every run with the paper's open-loop figures
+(``PAPER_OPENLOOP_MM``) inside the acceptance band (mean within ±15 %, max within ±20 %,
+``--mean-band``/``--max-band``) and prints PASS or MISS per figure; the exit status stays 0
+(a calibration report, not a gate).
 """
 
 from __future__ import annotations
@@ -53,6 +58,30 @@ CUBE_TOUR: tuple[tuple[int, int, int], ...] = (
     (-1, 1, 1),
     (-1, 1, -1),
 )
+
+
+#: The paper's open-loop errors (Section IV), mm: load (g) -> (mean, max).
+PAPER_OPENLOOP_MM: dict[float, tuple[float, float]] = {0.0: (4.61, 10.96), 100.0: (16.94, 21.93)}
+#: Acceptance band of the plant's calibration: relative half-widths for (mean, max).
+ACCEPT_BAND_REL: tuple[float, float] = (0.15, 0.20)
+
+
+def compare_with_paper(
+    result: dict[str, float], band_rel: tuple[float, float] = ACCEPT_BAND_REL
+) -> list[tuple[str, float, float, float, bool]]:
+    """(figure, simulated, paper, relative deviation, within band) for the mean and the max
+    of one run; empty when the paper has no figure for the run's load."""
+    paper = PAPER_OPENLOOP_MM.get(float(result["load_g"]))
+    if paper is None:
+        return []
+    rows = []
+    for name, key, ref, band in (
+        ("mean", "mean_mm", paper[0], band_rel[0]),
+        ("max", "max_mm", paper[1], band_rel[1]),
+    ):
+        dev = result[key] / ref - 1.0
+        rows.append((name, result[key], ref, dev, abs(dev) <= band))
+    return rows
 
 
 @dataclass(frozen=True)
@@ -216,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dt", type=float, default=0.02, help="command period, s (the paper: 20 ms)")
     ap.add_argument("--backlash-estimate", type=float, default=0.8)
     ap.add_argument("--no-elastic-compensation", action="store_true")
+    ap.add_argument("--mean-band", type=float, default=ACCEPT_BAND_REL[0], help="rel., ±")
+    ap.add_argument("--max-band", type=float, default=ACCEPT_BAND_REL[1], help="rel., ±")
     ap.add_argument(
         "--plant",
         action="append",
@@ -232,6 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         except json.JSONDecodeError:
             overrides[key] = value
     plant = PlantParams(**overrides)
+    results = []
     for load in args.load:
         for seed in args.seeds:
             r = run_openloop(
@@ -242,7 +274,20 @@ def main(argv: list[str] | None = None) -> int:
                 backlash_estimate=args.backlash_estimate,
                 elastic_compensation=not args.no_elastic_compensation,
             )
-            print(json.dumps({k: round(v, 3) for k, v in r.items()}))
+            print(json.dumps({k: round(v, 3) for k, v in r.items()}), flush=True)
+            results.append(r)
+    band = (args.mean_band, args.max_band)
+    print(f"paper comparison (band: mean ±{band[0]:.0%}, max ±{band[1]:.0%}):")
+    n_pass = n_all = 0
+    for r in results:
+        for name, sim, ref, dev, ok in compare_with_paper(r, band):
+            n_all += 1
+            n_pass += ok
+            print(
+                f"  {r['load_g']:5.0f} g seed {int(r['seed'])}: {name:4s} {sim:6.2f} mm"
+                f" vs paper {ref:6.2f} mm ({dev:+6.1%})  {'PASS' if ok else 'MISS'}"
+            )
+    print(f"  {n_pass}/{n_all} figures within the band")
     return 0
 
 
