@@ -107,16 +107,16 @@ class PlantParams(BaseModel):
     gravity_dir: tuple[float, float, float] = (0.0, -1.0, 0.0)
     gravity_m_s2: float = Field(9.80665, ge=0.0)
 
-    backlash_mm: float = Field(0.25, ge=0.0)
+    backlash_mm: float = Field(0.3, ge=0.0)
     backlash_tol_rel: float = Field(0.2, ge=0.0, lt=1.0)
-    friction_band_mm: float = Field(0.15, ge=0.0)
+    friction_band_mm: float = Field(0.1, ge=0.0)
     friction_elements: int = Field(4, ge=1, le=16)
     backlash_model: Literal["dead_zone", "play"] = "dead_zone"
     guide_friction_N: float = Field(0.3, ge=0.0, le=20.0)
     guide_friction_coeff: float = Field(0.02, ge=0.0, le=0.5)
     guide_viscous_N_s_mm: float = Field(0.002, ge=0.0, le=1.0)
     rod_friction_coeff: float = Field(0.03, ge=0.0, le=0.5)
-    slider_zero_tol_mm: float = Field(0.01, ge=0.0)
+    slider_zero_tol_mm: float = Field(0.05, ge=0.0)
     motor_tau_s: float = Field(0.015, gt=0.0)
     motor_speed_max: tuple[float, float, float, float, float, float] | None = None
     motor_accel_max: tuple[float, float, float, float, float, float] = (
@@ -134,12 +134,12 @@ class PlantParams(BaseModel):
     pendulum_damping_ratio: float = Field(0.02, gt=0.0, le=2.0)
 
     error_scale: float = Field(1.0, ge=0.0)
-    length_tol_rel: float = Field(0.015, ge=0.0, lt=0.2)
-    pitch_tol_rel: float = Field(0.015, ge=0.0, lt=0.2)
+    length_tol_rel: float = Field(0.025, ge=0.0, lt=0.2)
+    pitch_tol_rel: float = Field(0.025, ge=0.0, lt=0.2)
     E_tol_rel: float = Field(0.03, ge=0.0, lt=0.5)
     rod_diameter_tol_rel: float = Field(0.01, ge=0.0, lt=0.2)
     rod_angle_tol_rad: float = Field(0.005, ge=0.0, lt=0.2)
-    base_offset_tol_mm: float = Field(0.5, ge=0.0)
+    base_offset_tol_mm: float = Field(1.0, ge=0.0)
     base_tilt_tol_rad: float = Field(0.003, ge=0.0, lt=0.2)
 
     max_step_s: float = Field(0.002, gt=0.0, le=0.02)

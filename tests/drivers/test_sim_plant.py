@@ -499,12 +499,18 @@ def test_a_feed_move_rings_the_arm_at_its_mode_and_nothing_without_base_inertia(
     for inertia in (True, False):
         p = PlantParams(tip_load_g=100.0, error_scale=0.0, base_inertia=inertia)
         robot = SimulatedRobot(NOMINAL, p, initial_motors=m)
+        # Let the start-up settle first (the carriages settling in their play move the
+        # static tip by ~0.01 mm at t = 0, decaying with the arm's mode): only the feed
+        # move's ring is measured.
+        t0 = 1.0
+        robot.link.send_setpoints(m, 0.0)
+        robot.clock.sleep_until(t0)
         target = m.copy()
         target[1] += 5.0
-        robot.link.send_setpoints(target, 0.0)
+        robot.link.send_setpoints(target, t0)
         dev = []
         for i in range(800):
-            robot.clock.sleep_until((i + 1) * 0.002)
+            robot.clock.sleep_until(t0 + (i + 1) * 0.002)
             t = robot.truth()
             dev.append(t.tip_mm - t.tip_static_mm)
         d = np.array(dev)
