@@ -441,10 +441,11 @@ def run_fixture_bench(cycles: int = 2000, seed: int = 0) -> dict[str, Any]:
             "daqp+fixtures": fixtures,
             "pinv+clip": clipped,
         }
+        timed = _time_interleaved(methods, states, params)  # counts ``bound``: first
         out["cases"][str(n_rows)] = {
             "n": len(states),
             "bound_share": round(bound / max(1, len(states)), 3),
-            "methods": _time_interleaved(methods, states, params),
+            "methods": timed,
         }
     return out
 
