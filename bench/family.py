@@ -25,7 +25,8 @@ Laws (each spelled out here, so the table does not change with the defaults): ``
 ``estimator.identify = true``, ``estimator.id_fallback = "nominal"``,
 ``estimator.smooth_hz = 20``: today's defaults), ``ours-none`` (the same with the no-lead
 fallback ``id_fallback = "none"``), ``paper`` (the paper's law, controller.type = paper at
-20 ms) and ``nominal`` (ours with the fixed 3.5 Hz / 0.15 model, smoothed: identify = false) and
+20 ms) and ``nominal`` (ours with the fixed 3.5 Hz / 0.15 model, smoothed: identify = false),
+``former`` (the defaults before issue 20's second pass: the fixed model, no smoothing) and
 ``defaults`` (the scenario as it is, whatever the schema's defaults are).
 
 Prints the seed list, one line per run as it ends, then the table (true tip error mean/max
@@ -77,6 +78,7 @@ LAW_SETS: dict[str, list[str]] = {
     ],
     "paper": ["controller.type=paper", "controller.period_ms=20"],
     "nominal": ["estimator.identify=false", "estimator.smooth_hz=20"],
+    "former": ["estimator.identify=false", "estimator.smooth_hz=0"],
     "defaults": [],
 }
 
@@ -242,7 +244,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="3 plants (0, 100, 200 g)")
     ap.add_argument("--seeds", help="comma-separated seeds (default: the printed list)")
     ap.add_argument(
-        "--laws", default="ours,paper", help="of ours, ours-none, paper, nominal, defaults"
+        "--laws", default="ours,paper", help="of ours, ours-none, paper, nominal, former, defaults"
     )
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--json", help="write the rows and the misses to this file")

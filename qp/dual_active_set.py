@@ -17,7 +17,9 @@ W's normals, from a QR factorisation of M_Wᵀ) the dual step dλ = −R⁻¹ Q�
 multipliers; a multiplier reaching zero drops its constraint (partial step), otherwise p
 joins W when it becomes tight (full step). When no constraint is violated by more than the
 tolerance, z is the solution; a p that is linearly dependent on W and has no multiplier to
-release proves the problem infeasible.
+release proves the problem infeasible. After a full step, when the rows of W have drifted
+off their sides by more than 100·tol (a p nearly in W's span: the step is long and its
+round-off moves the others), the S-pair is recomputed from W as for a warm start.
 
 Why not DAQP itself: DAQP is the same method in C, but the Python call and its argument
 conversion cost several times its arithmetic on a 6-variable problem; compiled here, the
@@ -340,6 +342,53 @@ def solve_dual(
                 for i in range(n):
                     Mt[i, k] = mp[i]
                 k += 1
+                # z moved by t dz, dz = −(I − Π)m_p of norm rel·‖m_p‖, and dz has a
+                # round-off part in W's span of ≈ ε‖m_p‖: over the step t = viol / (rel
+                # ‖m_p‖)² that moves the rows of W off their sides by ≈ ε viol / rel².
+                # Negligible unless m_p is nearly in W's span (seen: rel ≈ 1e-6, rows of
+                # W left 6e-8 of their terms inside, the cost 0.018 above the minimum);
+                # then recompute the S-pair from W (z on W's sides, λ from them). 100·tol:
+                # the rows' own rounding (bench/fused_check.py's cycles stay below it).
+                drift = 0.0
+                for c in range(k):
+                    acc = -bW[c]
+                    mag = 1.0
+                    for i in range(n):
+                        acc += Mt[i, c] * z[i]
+                        mag += abs(Mt[i, c] * z[i])
+                    tmp[c] = acc
+                    drift = max(drift, abs(acc) / max(mag, abs(bW[c])))
+                if drift > 100.0 * tol:
+                    # The S-pair afresh from W, as for a warm start: the minimiser on W's
+                    # sides and its multipliers, dropping the most negative until all ≥ 0.
+                    while k > 0:
+                        _qr_span(Mt, k, Q, R)
+                        _forward_t(R, k, bW, tmp2)
+                        for c in range(k):
+                            acc = 0.0
+                            for i in range(n):
+                                acc += Q[i, c] * z0[i]
+                            y[c] = acc - tmp2[c]
+                        _back(R, k, y, lam)
+                        worst = -1
+                        wv = 0.0
+                        for c in range(k):
+                            if lam[c] < wv:
+                                wv = lam[c]
+                                worst = c
+                        if worst < 0:
+                            break
+                        for c in range(worst, k - 1):
+                            codes[c] = codes[c + 1]
+                            bW[c] = bW[c + 1]
+                            for i in range(n):
+                                Mt[i, c] = Mt[i, c + 1]
+                        k -= 1
+                    for i in range(n):
+                        acc = z0[i]
+                        for c in range(k):
+                            acc -= Q[i, c] * y[c]
+                        z[i] = acc
             else:
                 for c in range(j_block, k - 1):
                     codes[c] = codes[c + 1]

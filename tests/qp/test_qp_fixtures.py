@@ -81,23 +81,42 @@ def _dual_agrees(res: qp.StepResult, problem: qp.Problem) -> None:
     took a dependent row into a full working set and stopped 0.01 rad/s short in χ̇₄, at a
     cost 0.031 above the minimiser, which the dual found (a KKT point, checked there). The
     minimiser is unique (P positive definite), so the argmin is not compared then: the
-    dual's point must meet every row and cost no more than the fallback's."""
+    dual's point must meet every row and cost no more than the fallback's.
+
+    Where DAQP did solve it, the points agree to 1e-6 — or, at an ill-conditioned vertex,
+    the costs do: with nearly dependent rows at their bounds (smallest singular value of
+    the working set 1e-3 … 1e-5 of the largest) the minimiser moves by the rows' rounding
+    (1e-11 of their terms) over that singular value, and two solvers' answers were seen
+    2.6e-6 and 5e-6 apart, both KKT points to 1e-11, their costs equal to 1e-10 (of
+    8.25 and of 471)."""
     if res.status is qp.Status.SCALED or "widened" in res.reason:
         return
     dual = DUAL.solve(problem)
     assert dual.status in (qp.Status.OK, qp.Status.LIMITED), dual.reason
     scale = max(1.0, float(np.abs(res.chi_dot).max()))
-    if "daqp exitflag" not in res.reason:
-        np.testing.assert_allclose(dual.chi_dot, res.chi_dot, rtol=0, atol=1e-6 * scale)
-        return
-    assert not qp.violated_rows(problem, dual.chi_dot)
 
     def cost(x: np.ndarray) -> float:
         return float(0.5 * x @ problem.P @ x + problem.q @ x)
 
+    f_dual, f_ref = cost(dual.chi_dot), cost(res.chi_dot)
+    norms = np.linalg.norm(problem.A, axis=1)
+    if (norms <= 1e-9 * norms.max()).any():
+        # A row whose normal is round-off (seen: ±4.2e-12 χ̇₁ ≤ 0 beside rows of norm 50,
+        # a tube's rows at a straight segment) pins what it touches in exact arithmetic
+        # (the dual: χ̇₁ = 0) and is noise to DAQP (χ̇₁ = 20); the check accepts both, and
+        # which one is "the" minimiser is not decided by the rows: only feasibility is.
+        assert not qp.violated_rows(problem, dual.chi_dot)
+        return
+    if "daqp exitflag" not in res.reason:
+        if np.abs(dual.chi_dot - res.chi_dot).max() <= 1e-6 * scale:
+            return
+        assert not qp.violated_rows(problem, dual.chi_dot)
+        assert abs(f_dual - f_ref) <= 1e-9 * max(1.0, abs(f_ref)), (dual.chi_dot, res.chi_dot)
+        return
+    assert not qp.violated_rows(problem, dual.chi_dot)
     # The argmin comparison's tolerance, carried to the cost to first order.
     slack = 1e-6 * scale * float(np.abs(problem.P @ res.chi_dot + problem.q).sum())
-    assert cost(dual.chi_dot) <= cost(res.chi_dot) + slack, (dual.chi_dot, res.chi_dot)
+    assert f_dual <= f_ref + slack, (dual.chi_dot, res.chi_dot)
 
 
 def box(name: str, side: str, points: object, c: object, h: object, margin: float) -> Fixture:
