@@ -69,54 +69,48 @@ def fx(
 
 
 def _dual_agrees(res: qp.StepResult, problem: qp.Problem) -> None:
-    """The compiled dual active set solves the same problem (fixture rows included) to the
-    same point as DAQP, when DAQP solved that problem: not its widened retry (another
-    problem), nor its fallback.
+    """The compiled dual active set solves the same problem (fixture rows included) as
+    DAQP's path, when that path solved this problem (not its widened retry: another one):
+    the same point to 1e-6, or else a point that meets every row at no higher a cost
+    (1e-8 of it). The cost decides, not the argmin, where the argmin is not well
+    determined by the arithmetic or DAQP's path did not certify it:
 
-    When DAQP refuses the problem (reason "daqp exitflag …": a degenerate vertex of many
-    fixture rows, which it calls infeasible even widened), the fallback's answer (OSQP's
-    iterate refined by ``refine_active_set``, that refinement from zero, or a repaired
-    iterate) is feasible but not certified optimal: at the vertex of
-    ``test_a_degenerate_vertex_of_fixture_rows_is_solved_to_its_kkt_point`` the refinement
-    took a dependent row into a full working set and stopped 0.01 rad/s short in χ̇₄, at a
-    cost 0.031 above the minimiser, which the dual found (a KKT point, checked there). The
-    minimiser is unique (P positive definite), so the argmin is not compared then: the
-    dual's point must meet every row and cost no more than the fallback's.
+    * DAQP refused the problem (reason "daqp exitflag …": a degenerate vertex of many
+      fixture rows, called infeasible even widened), and its fallback (OSQP refined by
+      ``refine_active_set``, that refinement from zero, or a repaired iterate) is feasible
+      but not certified optimal. At the vertex of
+      ``test_the_dual_solves_a_degenerate_vertex_daqp_refuses`` the refinement took a
+      dependent row into a full working set and stopped 0.01 rad/s short in χ̇₄, at a cost
+      0.031 above the minimiser the dual found (a KKT point: test_dual_active_set.py).
+    * An ill-conditioned vertex: with nearly dependent rows at their bounds (smallest
+      singular value of the working set 1e-3 … 1e-8 of the largest) the minimiser moves by
+      the rows' rounding (1e-11 of their terms) over that singular value; answers were
+      seen 2.6e-6 … 6e-6 apart, both KKT points to 1e-11, the costs equal to 1e-10 of
+      them or the dual's the lower.
 
-    Where DAQP did solve it, the points agree to 1e-6 — or, at an ill-conditioned vertex,
-    the costs do: with nearly dependent rows at their bounds (smallest singular value of
-    the working set 1e-3 … 1e-5 of the largest) the minimiser moves by the rows' rounding
-    (1e-11 of their terms) over that singular value, and two solvers' answers were seen
-    2.6e-6 and 5e-6 apart, both KKT points to 1e-11, their costs equal to 1e-10 (of
-    8.25 and of 471)."""
+    P is positive definite, so the minimiser is unique: a lower cost among feasible
+    points is the better answer."""
     if res.status is qp.Status.SCALED or "widened" in res.reason:
         return
     dual = DUAL.solve(problem)
     assert dual.status in (qp.Status.OK, qp.Status.LIMITED), dual.reason
+    assert not qp.violated_rows(problem, dual.chi_dot)
     scale = max(1.0, float(np.abs(res.chi_dot).max()))
-
-    def cost(x: np.ndarray) -> float:
-        return float(0.5 * x @ problem.P @ x + problem.q @ x)
-
-    f_dual, f_ref = cost(dual.chi_dot), cost(res.chi_dot)
+    if np.abs(dual.chi_dot - res.chi_dot).max() <= 1e-6 * scale:
+        return
     norms = np.linalg.norm(problem.A, axis=1)
     if (norms <= 1e-9 * norms.max()).any():
         # A row whose normal is round-off (seen: ±4.2e-12 χ̇₁ ≤ 0 beside rows of norm 50,
         # a tube's rows at a straight segment) pins what it touches in exact arithmetic
         # (the dual: χ̇₁ = 0) and is noise to DAQP (χ̇₁ = 20); the check accepts both, and
-        # which one is "the" minimiser is not decided by the rows: only feasibility is.
-        assert not qp.violated_rows(problem, dual.chi_dot)
+        # the rows do not decide which is the minimiser: only feasibility is compared.
         return
-    if "daqp exitflag" not in res.reason:
-        if np.abs(dual.chi_dot - res.chi_dot).max() <= 1e-6 * scale:
-            return
-        assert not qp.violated_rows(problem, dual.chi_dot)
-        assert abs(f_dual - f_ref) <= 1e-9 * max(1.0, abs(f_ref)), (dual.chi_dot, res.chi_dot)
-        return
-    assert not qp.violated_rows(problem, dual.chi_dot)
-    # The argmin comparison's tolerance, carried to the cost to first order.
-    slack = 1e-6 * scale * float(np.abs(problem.P @ res.chi_dot + problem.q).sum())
-    assert f_dual <= f_ref + slack, (dual.chi_dot, res.chi_dot)
+
+    def cost(x: np.ndarray) -> float:
+        return float(0.5 * x @ problem.P @ x + problem.q @ x)
+
+    f_dual, f_ref = cost(dual.chi_dot), cost(res.chi_dot)
+    assert f_dual <= f_ref + 1e-8 * max(1.0, abs(f_ref)), (dual.chi_dot, res.chi_dot, res.reason)
 
 
 def box(name: str, side: str, points: object, c: object, h: object, margin: float) -> Fixture:
