@@ -71,6 +71,7 @@ def one_run(
         "timing": s.get("timing", {}),
         "realtime": s.get("loop_process", {}).get("realtime"),
         "wall_s": s.get("wall_time_s"),
+        "calibration": (s.get("calibration") or {}).get("commands"),
         "emulator": emu_stats,
     }
 
@@ -99,6 +100,8 @@ def main() -> int:
                 f"worst gaps {[g['gap_ms'] for g in t.get('worst_recent_gaps', [])][:3]} ms",
                 flush=True,
             )
+            if r.get("calibration"):
+                print(f"  calibration's commands: {r['calibration']}", flush=True)
             e = r.get("emulator", {})
             print(
                 f"  emulator: board {e.get('board_state')} {e.get('board_fault')!r}, "

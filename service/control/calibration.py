@@ -22,11 +22,12 @@ import bisect
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from drivers.interfaces import ActuatorLink, Clock, Tracker
+from drivers.interfaces import ActuatorLink, Clock, LinkError, Tracker
 
 Array = NDArray[np.float64]
 BENDING = (2, 3, 4, 5)
@@ -50,14 +51,83 @@ class CalibrationParams:
                 raise ValueError(f"calibration.{name} must be a finite number > 0, got {v!r}")
 
 
+class SendGaps:
+    """The command stream's timing: the gap between consecutive commands (a board's
+    watchdog trips on host silence longer than its 20 ms), the worst and where it was, and
+    what it was made of: the wake-up (``sleep_until`` returning late: the OS or the
+    interpreter lock held the thread) and the work between waking and the next command
+    (the tracker's sample, the bookkeeping)."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self.sends = 0
+        self.max_gap_s = 0.0
+        self.max_at: tuple[int, int] = (0, 0)
+        self.max_gap_wake_late_s = 0.0
+        self.max_wake_late_s = 0.0
+        self.max_work_s = 0.0
+        self.over_2_periods = 0
+        self._last = math.nan
+        self._woke = math.nan
+        self._late = 0.0
+
+    def woke(self, now: float, target: float) -> None:
+        self._woke = now
+        self._late = now - target
+        if self._late > self.max_wake_late_s:
+            self.max_wake_late_s = self._late
+
+    def sent(self, now: float, slider: int, k: int) -> None:
+        gap = now - self._last
+        if gap > self.max_gap_s:  # False on the first command (NaN)
+            self.max_gap_s = gap
+            self.max_at = (slider, k)
+            self.max_gap_wake_late_s = self._late
+        if gap > 2.0 * self.period_s:
+            self.over_2_periods += 1
+        work = now - self._woke
+        if work > self.max_work_s:
+            self.max_work_s = work
+        self._last = now
+        self._woke = math.nan
+        self._late = 0.0
+        self.sends += 1
+
+    def summary(self) -> dict[str, float | int | str]:
+        return {
+            "commands": self.sends,
+            "period_ms": round(self.period_s * 1e3, 3),
+            "max_gap_ms": round(self.max_gap_s * 1e3, 3),
+            "max_gap_at": self._where(),
+            "max_gap_wake_late_ms": round(self.max_gap_wake_late_s * 1e3, 3),
+            "gaps_over_2_periods": self.over_2_periods,
+            "max_wake_late_ms": round(self.max_wake_late_s * 1e3, 3),
+            "max_work_ms": round(self.max_work_s * 1e3, 3),
+        }
+
+    def _where(self) -> str:
+        slider, k = self.max_at
+        return "back at the start" if slider < 0 else f"slider {slider}, command {k}"
+
+    def describe(self) -> str:
+        return (
+            f"{self.sends} commands, worst gap {self.max_gap_s * 1e3:.1f} ms at "
+            f"{self._where()} (woke {self.max_gap_wake_late_s * 1e3:.1f} ms late); worst "
+            f"wake-up {self.max_wake_late_s * 1e3:.1f} ms late, worst work between commands "
+            f"{self.max_work_s * 1e3:.1f} ms"
+        )
+
+
 @dataclass(frozen=True)
 class HysteresisResult:
     """Per bending slider: the identified width (mm, NaN if it could not be measured), the
-    tip gain (mm of tip per mm of slider) and the samples used."""
+    tip gain (mm of tip per mm of slider) and the samples used; the command stream's
+    timing (:meth:`SendGaps.summary`)."""
 
     widths_mm: tuple[float, float, float, float]
     gains: tuple[float, float, float, float]
     samples: tuple[int, int, int, int]
+    send_timing: dict[str, float | int | str]
 
 
 def _triangle(t: float, A: float, T: float) -> float:
@@ -142,13 +212,48 @@ def identify_hysteresis(
     command stream stops there, and a board left tracking would trip its watchdog).
     """
     prm = params
-    T = prm.amplitude_mm / prm.speed_mm_s
     Tb = np.eye(4) if base_from_marker is None else np.asarray(base_from_marker, dtype=float)
     # The fits run after the last command: between two sliders the command stream must not
     # stop for as long as a fit takes (a board's watchdog is 20 ms; over the emulators the
     # stream went silent past it twice, 14-17 s into this calibration).
     strokes: list[tuple[Array, Array]] = []
     m0 = np.asarray(motors0, dtype=float)
+    gaps = SendGaps(prm.period_s)
+    try:
+        _strokes(link, tracker, clock, m0, prm, Tb, gaps, strokes)
+    except LinkError as exc:
+        # Say how the stream went up to the failure (a board's watchdog trips on host
+        # silence: was the host silent?).
+        raise LinkError(f"{exc} (motion calibration: {gaps.describe()})") from exc
+    if pause is not None:
+        pause()
+    widths, gains, counts = [], [], []
+    for cmd_arr, tip_arr in strokes:
+        w, g = width_from_stroke(cmd_arr, tip_arr, prm.moved_mm)
+        widths.append(w)
+        gains.append(g)
+        counts.append(len(tip_arr))
+    return HysteresisResult(
+        (widths[0], widths[1], widths[2], widths[3]),
+        (gains[0], gains[1], gains[2], gains[3]),
+        (counts[0], counts[1], counts[2], counts[3]),
+        gaps.summary(),
+    )
+
+
+def _strokes(
+    link: ActuatorLink,
+    tracker: Tracker,
+    clock: Clock,
+    m0: Array,
+    prm: CalibrationParams,
+    Tb: Array,
+    gaps: SendGaps,
+    strokes: list[tuple[Array, Array]],
+) -> None:
+    """The command stream of :func:`identify_hysteresis`: one triangle per bending slider,
+    each command timed into ``gaps``; the samples appended to ``strokes``."""
+    T = prm.amplitude_mm / prm.speed_mm_s
     for i in BENDING:
         t0 = clock.now_s()
         hist_t: list[float] = []
@@ -162,10 +267,12 @@ def identify_hysteresis(
             c = _triangle(min(k * prm.period_s, 4 * T), prm.amplitude_mm, T)
             m = m0.copy()
             m[i] += c
+            gaps.sent(clock.now_s(), i, k)
             link.send_setpoints(m, t)
             hist_t.append(t)
             hist_c.append(c)
             clock.sleep_until(t + prm.period_s)
+            gaps.woke(clock.now_s(), t + prm.period_s)
             s = tracker.latest()
             if s is None or s.frame == last_frame or not s.valid or s.position_mm is None:
                 continue
@@ -176,20 +283,9 @@ def identify_hysteresis(
             cmd_at.append(_interp(s.timestamp_s, hist_t, hist_c))
             tips.append(p)
         strokes.append((np.asarray(cmd_at), np.asarray(tips)))
-    link.send_setpoints(m0, clock.now_s())
-    if pause is not None:
-        pause()
-    widths, gains, counts = [], [], []
-    for cmd_arr, tip_arr in strokes:
-        w, g = width_from_stroke(cmd_arr, tip_arr, prm.moved_mm)
-        widths.append(w)
-        gains.append(g)
-        counts.append(len(tip_arr))
-    return HysteresisResult(
-        (widths[0], widths[1], widths[2], widths[3]),
-        (gains[0], gains[1], gains[2], gains[3]),
-        (counts[0], counts[1], counts[2], counts[3]),
-    )
+    now = clock.now_s()
+    gaps.sent(now, -1, 0)
+    link.send_setpoints(m0, now)
 
 
 class CalibrationError(RuntimeError):
@@ -206,7 +302,7 @@ def calibrated_widths(
     params: CalibrationParams,
     base_from_marker: Array | None = None,
     pause: Callable[[], None] | None = None,
-) -> tuple[tuple[float, float, float, float], dict[str, list[float]]]:
+) -> tuple[tuple[float, float, float, float], dict[str, Any]]:
     """Identify the hysteresis and return the widths to compensate (``fraction`` of each)
     with a summary for the run report. Raises :class:`CalibrationError` naming the sliders
     whose width could not be measured (and how many tracker samples each had)."""
@@ -223,5 +319,6 @@ def calibrated_widths(
     report = {
         "identified_mm": [round(float(x), 4) for x in hyst.widths_mm],
         "compensated_mm": [round(float(x), 4) for x in widths],
+        "commands": hyst.send_timing,
     }
     return widths, report

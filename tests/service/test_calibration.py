@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import kinematics
+from drivers.interfaces import LinkError
 from drivers.sim import PlantParams, SimulatedRobot, TrackerParams
 from service.control.calibration import (
     CalibrationParams,
@@ -86,3 +87,60 @@ def test_interp_equals_numpy(steps: list[float], values: list[float], x: float) 
     ys = values[: len(xs)]
     for q in (x, xs[0], xs[-1], xs[len(xs) // 2], xs[0] - 1.0, xs[-1] + 1.0):
         assert _interp(q, xs, ys) == float(np.interp(q, xs, ys))
+
+
+class _Clock:
+    """Simulated time; one ``sleep_until`` (the ``stall_at``-th) returns ``stall_s`` late."""
+
+    def __init__(self, stall_at: int, stall_s: float) -> None:
+        self.t = 0.0
+        self.sleeps = 0
+        self.stall_at = stall_at
+        self.stall_s = stall_s
+
+    def now_s(self) -> float:
+        return self.t
+
+    def sleep_until(self, t_s: float) -> None:
+        self.sleeps += 1
+        self.t = max(self.t, t_s) + (self.stall_s if self.sleeps == self.stall_at else 0.0)
+
+
+class _Link:
+    def __init__(self, fail_after: int | None = None) -> None:
+        self.sent: list[float] = []
+        self.fail_after = fail_after
+
+    def send_setpoints(self, positions: np.ndarray, t_s: float) -> None:
+        if self.fail_after is not None and len(self.sent) >= self.fail_after:
+            raise LinkError("board fault: watchdog")
+        self.sent.append(t_s)
+
+
+class _NoTracker:
+    def latest(self) -> None:
+        return None
+
+
+def test_the_command_streams_worst_gap_is_reported() -> None:
+    # The board's watchdog trips on host silence: the calibration times its own command
+    # stream (the gap between consecutive commands, and how much of it was a late wake-up)
+    # and reports it, in the run's summary and in the error when the link fails.
+    prm = CalibrationParams(period_s=0.002)
+    clock = _Clock(stall_at=1000, stall_s=0.030)
+    link = _Link()
+    res = identify_hysteresis(link, _NoTracker(), clock, np.zeros(6), prm)  # type: ignore[arg-type]
+    st_ = res.send_timing
+    assert st_["commands"] == len(link.sent)
+    assert st_["max_gap_ms"] == pytest.approx(32.0)
+    assert st_["max_gap_wake_late_ms"] == pytest.approx(30.0)
+    assert st_["gaps_over_2_periods"] == 1
+    assert st_["max_gap_at"] == "slider 2, command 1000"
+    quiet = identify_hysteresis(_Link(), _NoTracker(), _Clock(0, 0.0), np.zeros(6), prm)  # type: ignore[arg-type]
+    assert quiet.send_timing["max_gap_ms"] == pytest.approx(2.0)
+    assert quiet.send_timing["gaps_over_2_periods"] == 0
+    failing = _Link(fail_after=1500)
+    with pytest.raises(
+        LinkError, match=r"watchdog \(motion calibration: 1501 commands, worst gap 32\.0 ms"
+    ):
+        identify_hysteresis(failing, _NoTracker(), _Clock(1000, 0.030), np.zeros(6), prm)  # type: ignore[arg-type]
