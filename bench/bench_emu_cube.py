@@ -72,6 +72,9 @@ def one_run(
         "realtime": s.get("loop_process", {}).get("realtime"),
         "wall_s": s.get("wall_time_s"),
         "calibration": (s.get("calibration") or {}).get("commands"),
+        "host_gc": s.get("loop_process", {}).get("gc"),
+        "board_commands": s.get("hardware", {}).get("board_commands"),
+        "trajectory_t0_s": s.get("trajectory_t0_s"),
         "emulator": emu_stats,
     }
 
@@ -102,12 +105,19 @@ def main() -> int:
             )
             if r.get("calibration"):
                 print(f"  calibration's commands: {r['calibration']}", flush=True)
+            if r.get("board_commands"):
+                print(
+                    f"  board commands as sent (trajectory from t = {r.get('trajectory_t0_s')} "
+                    f"s): {r['board_commands']}",
+                    flush=True,
+                )
             e = r.get("emulator", {})
             print(
                 f"  emulator: board {e.get('board_state')} {e.get('board_fault')!r}, "
                 f"{e.get('datagrams')} datagrams, max queue wait {e.get('max_rx_delay_ms')} ms "
                 f"(kernel stamps {e.get('kernel_timestamps')}), plant overruns "
-                f"{e.get('plant_overruns')}; {e.get('realtime')}; host {r.get('realtime')}",
+                f"{e.get('plant_overruns')}, gc {e.get('gc')}; {e.get('realtime')}; "
+                f"host {r.get('realtime')}, host gc {r.get('host_gc')}",
                 flush=True,
             )
     print(f"{ok} of {args.runs} runs completed without FAULT at {args.period_ms:g} ms")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import itertools
 import json
 import math
@@ -472,11 +473,18 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     from service.config.build import build_emulator
     from service.config.load import load_scenario, scenario_from_dict
     from service.experiments.execute import stop_on_signals
-    from service.rt import emulator_realtime
+    from service.rt import GcTimer, emulator_realtime
 
     sc = load_scenario(args.scenario, args.set or []) if args.scenario else scenario_from_dict({})
     emu = build_emulator(sc, args.host, args.board_port, args.vega_port)
     grants = emulator_realtime() if args.realtime else ["real time: not asked (--no-realtime)"]
+    # The start-up heap (modules, the simulator, ~140 000 objects) out of every collection,
+    # before the threads start: a full collection over it holds the interpreter lock, and
+    # with it the board's replies and the plant's steps, for 180-205 ms here (past the
+    # host's 100 ms link timeout). Later garbage is still collected, over what is new.
+    gc.collect()
+    gc.freeze()
+    gc_timer = GcTimer()
     try:
         # SIGTERM too unwinds here (from before the first line: whoever reads it may stop
         # us at once), so the figures below are printed.
@@ -490,7 +498,18 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         pass
     finally:
         emu.stop()
-        print(json.dumps({"stopped": emu.stats()}), flush=True)
+        gc_timer.stop()
+        print(
+            json.dumps(
+                {
+                    "stopped": {
+                        **emu.stats(),
+                        "gc": {**gc_timer.summary(), "frozen_objects": gc.get_freeze_count()},
+                    }
+                }
+            ),
+            flush=True,
+        )
     return 0
 
 

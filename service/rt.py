@@ -296,6 +296,40 @@ def emulator_realtime(priority: int = EMULATOR_RT_PRIORITY) -> list[str]:
     return out
 
 
+class GcTimer:
+    """Times the interpreter's garbage collections (``gc.callbacks``): how many of each
+    generation and the longest. A collection holds the interpreter lock for as long as it
+    takes, every thread of the process waits: in ``contiq emulate`` a full collection
+    over its start-up heap (~140 000 objects) took 180-205 ms, longer than the host's
+    100 ms link timeout. :meth:`stop` removes the callback."""
+
+    def __init__(self) -> None:
+        self.counts = [0, 0, 0]
+        self.max_s = [0.0, 0.0, 0.0]
+        self._t0 = 0.0
+        gc.callbacks.append(self._on)
+
+    def _on(self, phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+            return
+        g = int(info.get("generation", 2))
+        dt = time.perf_counter() - self._t0
+        self.counts[g] += 1
+        if dt > self.max_s[g]:
+            self.max_s[g] = dt
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "collections": list(self.counts),
+            "max_ms": [round(x * 1e3, 3) for x in self.max_s],
+        }
+
+    def stop(self) -> None:
+        with contextlib.suppress(ValueError):
+            gc.callbacks.remove(self._on)
+
+
 def freeze_gc() -> None:
     """After warm-up: what exists now is kept for good (out of every collection), and the
     collector runs only when the loop calls :func:`idle_gc`, between cycles."""

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from drivers.board.link import LinkStats
 from drivers.interfaces import LinkError
 from service.api.motion import StopReference
 from service.config import build
@@ -31,6 +32,7 @@ from service.control.state import OperatingState
 from service.fixture_metrics import FixtureMeter
 from service.provenance import provenance, utc_now
 from service.rt import (
+    GcTimer,
     Outbox,
     RemoteRunSink,
     decode_record,
@@ -283,6 +285,7 @@ def _run_child(
     # over often (the default 5 ms would hold the loop off for a whole interval).
     sys.setswitchinterval(settings.switch_interval_s)
     grants: list[str] = []
+    gc_timer: list[GcTimer] = []
     sink = RemoteRunSink(outbox) if with_telemetry else None
 
     def prog(x: float) -> None:
@@ -295,6 +298,8 @@ def _run_child(
         # resumes (else the board's watchdog trips).
         plant.hold()
         freeze_gc()
+        # From here every collection is the loop's own idle-time one: timed for the summary.
+        gc_timer.append(GcTimer())
         cycles = [0]
 
         def idle(slack_s: float) -> None:
@@ -320,6 +325,8 @@ def _run_child(
         finally:
             plant.close()
         res.summary["loop_process"] = {"pid": os.getpid(), "realtime": grants}
+        if gc_timer:
+            res.summary["loop_process"]["gc"] = gc_timer[0].summary()
         outbox.put(("result", res))
     except BaseException as exc:
         try:
@@ -527,10 +534,17 @@ def _run_on(
         summary["identification"] = loop.estimator.ident.report()
     if plant.hardware is not None and sc.hardware is not None:
         link, tracker = plant.link, plant.tracker
+        link_stats = getattr(link, "stats", None)
+        if not isinstance(link_stats, LinkStats):
+            link_stats = None
         summary["hardware"] = {
             "board": sc.hardware.board,
             "tracker": sc.hardware.tracker,
             "board_counters": dict(getattr(getattr(link, "stats", None), "last_board", {})),
+            # The gaps between the board's POSITION commands as sent (calibration and loop;
+            # t_s on the loop clock, the trajectory began at trajectory_t0_s): the board's
+            # watchdog trips on one longer than hardware.board_watchdog_ms.
+            "board_commands": link_stats.command_gaps() if link_stats is not None else {},
             "tracker_counts": dict(getattr(tracker, "counts", {})),
         }
     if rerun_sink is not None:

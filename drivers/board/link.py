@@ -78,13 +78,56 @@ class BoardLinkParams:
             raise ValueError(f"board.period_s must be in [1e-4, 1] s, got {self.period_s!r}")
 
 
+#: How many of the longest gaps between POSITION commands :class:`LinkStats` keeps.
+WORST_COMMAND_GAPS = 5
+
+
 @dataclass
 class LinkStats:
+    """Counters of the link, and the gaps between consecutive POSITION commands while the
+    board tracks (a HOLD or RESET in between ends the stretch: the board's watchdog is
+    disarmed then). That gap, as the host sent it, is what the board's watchdog sees, less
+    the wire's jitter: the loop's own gap statistic is between cycle starts, and a stall
+    inside a cycle before its command adds to the next one."""
+
     sent: int = 0
     received: int = 0
     bad_frames: int = 0
     old_telemetry: int = 0
     last_board: dict[str, int] = field(default_factory=dict)
+    positions: int = 0
+    max_command_gap_s: float = 0.0
+    #: (gap s, loop-clock time s of the command that ended it), longest first
+    worst_command_gaps: list[tuple[float, float]] = field(default_factory=list)
+    _last_position_s: float | None = None
+
+    def position_sent(self, t_s: float) -> None:
+        self.positions += 1
+        prev = self._last_position_s
+        self._last_position_s = t_s
+        if prev is None:
+            return
+        gap = t_s - prev
+        worst = self.worst_command_gaps
+        if len(worst) < WORST_COMMAND_GAPS or gap > worst[-1][0]:
+            worst.append((gap, t_s))
+            worst.sort(key=lambda x: -x[0])
+            del worst[WORST_COMMAND_GAPS:]
+            self.max_command_gap_s = worst[0][0]
+
+    def stream_paused(self) -> None:
+        self._last_position_s = None
+
+    def command_gaps(self) -> dict[str, object]:
+        """The POSITION stream's gaps for a summary (ms)."""
+        return {
+            "position_commands": self.positions,
+            "max_gap_ms": round(self.max_command_gap_s * 1e3, 3),
+            "worst_gaps": [
+                {"gap_ms": round(g * 1e3, 3), "t_s": round(t, 4)}
+                for g, t in self.worst_command_gaps
+            ],
+        }
 
 
 class BoardLink:
@@ -146,6 +189,10 @@ class BoardLink:
             self._t_tx = self.clock.now_s()
         self._sock.send(encode_command(cmd))
         self.stats.sent += 1
+        if mode is Mode.POSITION:
+            self.stats.position_sent(self.clock.now_s())
+        else:
+            self.stats.stream_paused()
 
     def _wait_telemetry(
         self, pred: Callable[[Telemetry], bool], timeout_s: float

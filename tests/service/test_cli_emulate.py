@@ -42,3 +42,8 @@ def test_emulate_reports_its_grants_and_its_figures_on_sigterm(realtime: bool) -
     s = stopped[0]
     assert s["datagrams"] == 0 and s["board_state"] == "BOOT" and s["board_fault"] == ""
     assert s["max_rx_delay_ms"] == 0.0
+    # Its start-up heap is out of the collector's reach: a full collection over it held the
+    # interpreter lock (the board's replies with it) for 180-205 ms, past the host's 100 ms
+    # link timeout. The collections it did run are counted and timed.
+    assert s["gc"]["frozen_objects"] > 10_000
+    assert len(s["gc"]["collections"]) == 3 and len(s["gc"]["max_ms"]) == 3

@@ -291,3 +291,23 @@ def test_the_outbox_never_blocks_drops_only_telemetry_and_keeps_order() -> None:
     assert answers == list(range(0, 2000, 100))  # none lost, in order
     records = [m[1] for m in got if m[0] == "records"]
     assert records == sorted(records) and len(records) == 2000 - box.dropped
+
+
+def test_the_gc_timer_counts_and_times_collections_and_stops() -> None:
+    import gc
+
+    from service.rt import GcTimer
+
+    timer = GcTimer()
+    try:
+        gc.collect()
+        gc.collect(0)
+        s = timer.summary()
+        assert s["collections"][2] >= 1 and s["collections"][0] >= 1
+        assert s["max_ms"][2] >= 0.0
+    finally:
+        timer.stop()
+    n = timer.summary()["collections"][2]
+    gc.collect()
+    assert timer.summary()["collections"][2] == n
+    timer.stop()  # twice is harmless
