@@ -15,7 +15,10 @@ so the board moves the same plant the tracker observes.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -128,6 +131,8 @@ class HardwareEmulator:
         self.core = BoardCore(self.backend, board)
         self.board = BoardServer(self.core, host, board_port, time_s=clock.now_s)
         self.vega = VegaEmulator(robot.tracker, host, vega_port, vega)
+        #: SCHED_FIFO priorities given to the serving threads at start (see _serve_first)
+        self.priorities: dict[str, int] = {}
 
     @property
     def endpoints(self) -> Endpoints:
@@ -139,7 +144,36 @@ class HardwareEmulator:
         self.runner.start()
         self.board.start()
         self.vega.start()
+        self.priorities = self._serve_first()
         return self
+
+    def _serve_first(self) -> dict[str, int]:
+        """In a SCHED_FIFO process, the board's thread two priorities above the plant's
+        stepper and the Vega's one above (its connections' threads inherit it): a thread
+        made runnable by a datagram then preempts the stepper and has the interpreter lock
+        within a switch interval. At one FIFO priority it waited for the stepper to sleep:
+        measured, a busy 50 ms step in another thread held a datagram 50.1 ms in the
+        queue, 0.8 ms with the serving thread one priority above; over the emulators the
+        board's queue wait reached 195 ms with no garbage collection, the host on time,
+        and the host faulted on its 100 ms link timeout (docs/benchmarks.md, issue 15).
+        The stepper still runs whenever they wait, which is nearly always. Returns the
+        priorities set (empty in the normal class)."""
+        if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) != os.SCHED_FIFO:
+            return {}
+        base = os.sched_getparam(0).sched_priority
+        top = os.sched_get_priority_max(os.SCHED_FIFO)
+        out: dict[str, int] = {}
+        for name, thread, prio in (
+            ("board", getattr(self.board, "_thread", None), base + 2),
+            ("vega", next(iter(getattr(self.vega, "_threads", [])), None), base + 1),
+        ):
+            tid = thread.native_id if isinstance(thread, threading.Thread) else None
+            if tid is None:
+                continue
+            with contextlib.suppress(OSError):
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(min(prio, top)))
+                out[name] = min(prio, top)
+        return out
 
     def check(self) -> None:
         """Raise if a serving thread or the plant died."""
@@ -170,6 +204,7 @@ class HardwareEmulator:
                 "board_state": core.state.name,
                 "board_fault": core.fault_detail,
                 "plant_overruns": int(getattr(self.runner, "overruns", 0)),
+                "thread_priorities": dict(self.priorities),
             }
 
     def stop(self) -> None:

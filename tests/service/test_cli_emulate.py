@@ -46,4 +46,10 @@ def test_emulate_reports_its_grants_and_its_figures_on_sigterm(realtime: bool) -
     # interpreter lock (the board's replies with it) for 180-205 ms, past the host's 100 ms
     # link timeout. The collections it did run are counted and timed.
     assert s["gc"]["frozen_objects"] > 10_000
+    # Granted SCHED_FIFO, its serving threads run above the plant's stepper (at one FIFO
+    # priority a busy step held the board's datagrams in the queue until it slept).
+    if "SCHED_FIFO priority 40 granted" in " | ".join(hello["realtime"]):
+        assert s["thread_priorities"] == {"board": 42, "vega": 41}
+    else:
+        assert s["thread_priorities"] == {}
     assert len(s["gc"]["collections"]) == 3 and len(s["gc"]["max_ms"]) == 3
