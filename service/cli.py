@@ -479,9 +479,10 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     emu = build_emulator(sc, args.host, args.board_port, args.vega_port)
     grants = emulator_realtime() if args.realtime else ["real time: not asked (--no-realtime)"]
     # The start-up heap (modules, the simulator, ~140 000 objects) out of every collection,
-    # before the threads start: a full collection over it holds the interpreter lock, and
-    # with it the board's replies and the plant's steps, for 180-205 ms here (past the
-    # host's 100 ms link timeout). Later garbage is still collected, over what is new.
+    # before the threads start: a full collection over it would hold the interpreter lock,
+    # and with it the board's replies and the plant's steps, for 180-205 ms (measured here,
+    # past the host's 100 ms link timeout). A run makes few collections (3 young ones in
+    # each bench run), so this is insurance, not a cure; the figures count them.
     gc.collect()
     gc.freeze()
     gc_timer = GcTimer()
