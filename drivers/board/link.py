@@ -18,6 +18,7 @@ connected socket). After a fault, :meth:`send_setpoints` raises
 from __future__ import annotations
 
 import math
+import os
 import socket
 import threading
 import time
@@ -339,12 +340,51 @@ class BoardLink:
                 self._latch(f"board unreachable: {exc}")
                 raise LinkError(self._fault or str(exc)) from None
 
+    def _drain(self) -> None:
+        """Read what the socket holds now, in the caller's thread (caller holds the lock).
+        After the host itself was held off (its receiver thread shares the loop's CPU one
+        priority below it, so the loop runs first when both wake), the board's answers may
+        be sitting in the socket unread: a board that answered is not silent."""
+        # os.read on the descriptor, not sock.recv: a socket with a timeout (the receiver's
+        # 20 ms) polls for that long before any recv, MSG_DONTWAIT or not, so an empty
+        # queue would stall the caller's cycle 20 ms; the descriptor itself is
+        # non-blocking (CPython's timeout mode), so this returns at once.
+        fd = self._sock.fileno()
+        while True:
+            try:
+                data = os.read(fd, 2048)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionRefusedError:
+                if self._session is not None:
+                    self._latch("board unreachable (ICMP port unreachable)")
+                return
+            except OSError:
+                return  # closed: the receiver reports it
+            t_rx = self.clock.now_s()
+            try:
+                frame = decode(data)
+            except FrameError:
+                self.stats.bad_frames += 1
+                continue
+            if not isinstance(frame, Telemetry):
+                self.stats.bad_frames += 1
+                continue
+            self.stats.received += 1
+            self._on_telemetry(frame, t_rx)
+            self._new.notify_all()
+
     def _check_timeout(self) -> None:
         # The board answers commands; silence only counts while we are commanding (an idle
         # host before its loop starts gets no telemetry and is not faulted for it).
         if self._t_tx <= self._t_rx:
             return
         age = self.clock.now_s() - self._t_tx
+        if age > self.params.timeout_s:
+            self._drain()
+            if self._t_tx <= self._t_rx:
+                return
+            age = self.clock.now_s() - self._t_tx
         if age > self.params.timeout_s:
             self._latch(
                 f"no telemetry from board for {age * 1e3:.0f} ms of commanding "

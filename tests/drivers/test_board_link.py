@@ -314,3 +314,57 @@ def test_explicit_hold_disarms_the_watchdog_until_the_next_command(board: BoardS
     assert wait_until(lambda: board.core.state is not BoardState.TRACKING)
     assert board.core.state is BoardState.FAULT and board.core.fault_bits == FaultBits.WATCHDOG
     link.close()
+
+
+class _StepClock:
+    """The link's loop clock, moved by the test (no sleeping past the timeout)."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def now_s(self) -> float:
+        return self.t
+
+    def sleep_until(self, t_s: float) -> None:
+        self.t = max(self.t, t_s)
+
+
+def test_answers_waiting_in_the_socket_are_not_silence() -> None:
+    # The host's receiver thread runs below its loop on the loop's CPU: after the host was
+    # held off, the loop checks the link before the receiver has read the board's answers.
+    # Those answers, in the socket, mean the board is there: no "no telemetry" fault.
+    server = BoardServer(BoardCore(IdealMotors(HOME), BoardParams(watchdog_s=5.0))).start()
+    clock = _StepClock()
+    link = BoardLink(
+        *server.address,
+        clock,  # type: ignore[arg-type]
+        BoardLinkParams(period_s=PERIOD_S, timeout_s=0.1, connect_timeout_s=CONNECT_S),
+    )
+    try:
+        link._stop.set()  # the receiver stops reading: it is "held off"
+        link._thread.join(timeout=DEADLINE_S)
+        assert not link._thread.is_alive()
+        clock.t += 0.01  # after the handshake's answers
+        link.send_setpoints(HOME, clock.now_s())
+        assert wait_until(lambda: server.datagrams >= 3)  # HELLO, RESET, this POSITION
+        time.sleep(0.05)  # its answer is in our socket by now
+        clock.t += 1.0  # ten timeouts later on the loop clock
+        state = link.read_state()
+        assert state.fault is None, state.fault
+        assert link.fault is None
+        # An empty socket is not waited on: the caller's cycle goes on at once (the
+        # receiver's socket timeout, 20 ms, here 5 s, must not apply to this read).
+        link._sock.settimeout(5.0)
+        w0 = time.perf_counter()
+        with link._lock:
+            link._drain()
+        assert time.perf_counter() - w0 < 1.0
+        # And a board that really is gone still faults within the timeout.
+        server.stop()
+        with pytest.raises(LinkError, match=r"no telemetry from board|unreachable"):
+            for _ in range(3):
+                link.send_setpoints(HOME, clock.now_s())
+                clock.t += 1.0
+    finally:
+        link.close()
+        server.stop()
