@@ -301,7 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     print(table(plants, rows, laws))
     misses = check(plants, rows)
     print()
-    if misses:
+    if "ours" not in laws:
+        print("targets not checked: they apply to the law 'ours', which did not run")
+    elif misses:
         print(f"targets missed ({len(misses)}):")
         for m in misses:
             print(f"  {m}")
