@@ -48,6 +48,13 @@ period_ms = 20.0
 kind = "waypoints"
 waypoints_mm = [[20.0, 0.0, 205.0], [20.0, 20.0, 205.0], [0.0, 20.0, 215.0], [0.0, 0.0, 205.0]]
 v_max_mm_s = 10.0
+
+# The fixed nominal model: what this compares is the path over the wire, and with online
+# identification the run is sensitive to the last bit of every timestamp (measured: 0.443
+# over the wire against 0.329 mm in process, and 0.342 against 0.434 with smooth_hz = 0,
+# whether the identified model became trusted differing between the two).
+[estimator]
+identify = false
 """
 
 
