@@ -122,6 +122,57 @@ def _forward_t(R: FloatArray, k: int, rhs: FloatArray, out: FloatArray) -> None:
         out[i] = acc / R[i, i]
 
 
+@njit(cache=True)
+def _solve_on(
+    Mt: FloatArray,
+    k: int,
+    Q: FloatArray,
+    R: FloatArray,
+    bW: FloatArray,
+    codes: IntArray,
+    z0: FloatArray,
+    y: FloatArray,
+    lam: FloatArray,
+    tmp2: FloatArray,
+    z: FloatArray,
+) -> int:
+    """The minimiser z on the sides of the working set (its first k columns of Mt, k
+    bounds bW) and its multipliers λ, dropping the most negative multiplier until all are
+    ≥ 0; returns the working set's new size. y = Q₁ᵀ z₀ − R⁻ᵀ b, z = z₀ − Q₁ y, λ = R⁻¹ y:
+    the same S-pair as the normal equations (M Mᵀ) λ = M z₀ − b, without squaring the
+    conditioning of M."""
+    n = z0.shape[0]
+    while k > 0:
+        _qr_span(Mt, k, Q, R)
+        _forward_t(R, k, bW, tmp2)
+        for c in range(k):
+            acc = 0.0
+            for i in range(n):
+                acc += Q[i, c] * z0[i]
+            y[c] = acc - tmp2[c]
+        _back(R, k, y, lam)
+        worst = -1
+        wv = 0.0
+        for c in range(k):
+            if lam[c] < wv:
+                wv = lam[c]
+                worst = c
+        if worst < 0:
+            break
+        for c in range(worst, k - 1):
+            codes[c] = codes[c + 1]
+            bW[c] = bW[c + 1]
+            for i in range(n):
+                Mt[i, c] = Mt[i, c + 1]
+        k -= 1
+    for i in range(n):
+        acc = z0[i]
+        for c in range(k):
+            acc -= Q[i, c] * y[c]
+        z[i] = acc
+    return k
+
+
 @njit(
     types.Tuple(
         (types.Array(_F, 1, "C"), types.int64, types.int64, types.Array(types.int64, 1, "C"))
@@ -218,37 +269,8 @@ def solve_dual(
         codes[k] = code
         bW[k] = side * bound
         k += 1
-    # y = Q₁ᵀ z₀ − R⁻ᵀ b,  z = z₀ − Q₁ y,  λ = R⁻¹ y: the same S-pair as the normal
-    # equations (M Mᵀ) λ = M z₀ − b, without squaring the conditioning of M.
     y = np.zeros(n)
-    while k > 0:
-        _qr_span(Mt, k, Q, R)
-        _forward_t(R, k, bW, tmp2)
-        for c in range(k):
-            acc = 0.0
-            for i in range(n):
-                acc += Q[i, c] * z0[i]
-            y[c] = acc - tmp2[c]
-        _back(R, k, y, lam)
-        worst = -1
-        wv = 0.0
-        for c in range(k):
-            if lam[c] < wv:
-                wv = lam[c]
-                worst = c
-        if worst < 0:
-            break
-        for c in range(worst, k - 1):
-            codes[c] = codes[c + 1]
-            bW[c] = bW[c + 1]
-            for i in range(n):
-                Mt[i, c] = Mt[i, c + 1]
-        k -= 1
-    for i in range(n):
-        acc = z0[i]
-        for c in range(k):
-            acc -= Q[i, c] * y[c]
-        z[i] = acc
+    k = _solve_on(Mt, k, Q, R, bW, codes, z0, y, lam, tmp2, z)
     iters = 0
     status = ITERATION_LIMIT
     while iters <= max_iter:
@@ -361,34 +383,7 @@ def solve_dual(
                 if drift > 100.0 * tol:
                     # The S-pair afresh from W, as for a warm start: the minimiser on W's
                     # sides and its multipliers, dropping the most negative until all ≥ 0.
-                    while k > 0:
-                        _qr_span(Mt, k, Q, R)
-                        _forward_t(R, k, bW, tmp2)
-                        for c in range(k):
-                            acc = 0.0
-                            for i in range(n):
-                                acc += Q[i, c] * z0[i]
-                            y[c] = acc - tmp2[c]
-                        _back(R, k, y, lam)
-                        worst = -1
-                        wv = 0.0
-                        for c in range(k):
-                            if lam[c] < wv:
-                                wv = lam[c]
-                                worst = c
-                        if worst < 0:
-                            break
-                        for c in range(worst, k - 1):
-                            codes[c] = codes[c + 1]
-                            bW[c] = bW[c + 1]
-                            for i in range(n):
-                                Mt[i, c] = Mt[i, c + 1]
-                        k -= 1
-                    for i in range(n):
-                        acc = z0[i]
-                        for c in range(k):
-                            acc -= Q[i, c] * y[c]
-                        z[i] = acc
+                    k = _solve_on(Mt, k, Q, R, bW, codes, z0, y, lam, tmp2, z)
             else:
                 for c in range(j_block, k - 1):
                     codes[c] = codes[c + 1]
