@@ -264,18 +264,22 @@ class BoardLink:
             except OSError:
                 return  # the socket was closed
             t_rx = self.clock.now_s()
-            try:
-                frame = decode(data)
-            except FrameError:
-                self.stats.bad_frames += 1
-                continue
-            if not isinstance(frame, Telemetry):
-                self.stats.bad_frames += 1
-                continue
             with self._new:
-                self.stats.received += 1
-                self._on_telemetry(frame, t_rx)
-                self._new.notify_all()
+                self._take(data, t_rx)
+
+    def _take(self, data: bytes, t_rx: float) -> None:
+        """Count and fold in one datagram received at ``t_rx``; the caller holds ``_new``."""
+        try:
+            frame = decode(data)
+        except FrameError:
+            self.stats.bad_frames += 1
+            return
+        if not isinstance(frame, Telemetry):
+            self.stats.bad_frames += 1
+            return
+        self.stats.received += 1
+        self._on_telemetry(frame, t_rx)
+        self._new.notify_all()
 
     def _on_telemetry(self, tm: Telemetry, t_rx: float) -> None:
         if self._session is not None and tm.session != self._session:
@@ -361,18 +365,7 @@ class BoardLink:
                 return
             except OSError:
                 return  # closed: the receiver reports it
-            t_rx = self.clock.now_s()
-            try:
-                frame = decode(data)
-            except FrameError:
-                self.stats.bad_frames += 1
-                continue
-            if not isinstance(frame, Telemetry):
-                self.stats.bad_frames += 1
-                continue
-            self.stats.received += 1
-            self._on_telemetry(frame, t_rx)
-            self._new.notify_all()
+            self._take(data, self.clock.now_s())
 
     def _check_timeout(self) -> None:
         # The board answers commands; silence only counts while we are commanding (an idle
