@@ -374,6 +374,9 @@ class BoardServer:
         # The largest delay (s) between a datagram's arrival and its application: what a
         # watchdog run on the handling time would have added to the host's gaps.
         self.max_rx_delay_s = 0.0
+        # Board times (s) that bound a queued datagram's arrival from below (see _receive).
+        self._last_arrival_s = -math.inf
+        self._empty_at_s = -math.inf
         self.error: BaseException | None = None
 
     def start(self) -> BoardServer:
@@ -393,11 +396,16 @@ class BoardServer:
             if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
                 sec, nsec = struct.unpack("qq", payload[:16])
                 # The kernel stamps on the wall clock: only the datagram's age is taken
-                # from it (a difference over milliseconds, untouched by clock slewing);
-                # an age outside [0, 1] s is a clock step, and the read time stands.
+                # from it, and kept within what is known for sure, so that a step of the
+                # wall clock cannot move it outside: it came after its predecessor and
+                # after the last read that found the queue empty, and before this read.
+                # (A fixed window on the age, 1 s once, turned a stall longer than the
+                # window into a false "no valid command for 1021 ms".)
                 age_s = time.time() - (sec + nsec * 1e-9)
-                if 0.0 <= age_s <= 1.0:
-                    arrived_s = now_s - age_s
+                if math.isfinite(age_s):
+                    earliest_s = max(self._last_arrival_s, self._empty_at_s)
+                    arrived_s = min(now_s, max(earliest_s, now_s - age_s))
+        self._last_arrival_s = arrived_s
         self.max_rx_delay_s = max(self.max_rx_delay_s, now_s - arrived_s)
         return data, addr, arrived_s
 
@@ -409,6 +417,7 @@ class BoardServer:
                     got = self._receive()
                 except BlockingIOError:
                     # Empty at some instant after checked_s: nothing arrived before it.
+                    self._empty_at_s = checked_s
                     with self.lock:
                         self.core.tick(checked_s)
                     select.select([self._sock], [], [], self.tick_s)

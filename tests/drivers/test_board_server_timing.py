@@ -6,7 +6,8 @@ The stall is made by holding the server's lock (what its thread must take to app
 datagram), as the interpreter lock or the OS scheduler hold it off in ``contiq emulate``.
 The host is a raw UDP socket in this process; wall-clock margins are wide (a busy 2-core
 machine stalls a thread for ~100 ms now and then): a 0.3 s watchdog, commands every 20 ms,
-stalls of 1 s, and a real silence of 1 s. Last, the emulator's mailbox between the board
+stalls of 1.5 s (longer than the [0, 1] s window on a datagram's age that once made the
+stalled server trip), and a real silence of 1.5 s. Last, the emulator's mailbox between the board
 thread and the simulator (no wall clock).
 """
 
@@ -26,7 +27,7 @@ from drivers.interfaces import MotorState
 HOME = np.array([0.0, 60.0, 0.0, 0.0, 0.0, 0.0])
 WATCHDOG_S = 0.3
 PERIOD_S = 0.02
-STALL_S = 1.0
+STALL_S = 1.5
 DEADLINE_S = 10.0
 
 
