@@ -242,11 +242,20 @@ class DaqpSolver:
                 )
         if flag < 1:
             # The problem is feasible by construction (zero velocity meets every row), so a
-            # failure is numerical: solve it with the exact active-set method from zero.
-            x0 = refine_active_set(problem, np.zeros(N_DOF))
+            # failure is numerical (a degenerate vertex: several nearly dependent rows
+            # active at once). The compiled dual active-set method solves it cold; the
+            # primal active-set method from zero is the last resort.
+            x0, dflag, dit, _ = solve_dual(
+                problem.P, problem.q, problem.A, problem.l, problem.u,
+                np.zeros(0, dtype=np.int64), 200, 1e-11,
+            )  # fmt: skip
+            it += int(dit)
+            note = f"daqp exitflag {flag}, solved by the dual active set"
+            if dflag != DUAL_OK:
+                x0 = refine_active_set(problem, np.zeros(N_DOF))
+                note = f"daqp exitflag {flag}, solved by the active-set fallback"
             if x0 is None:
                 return _zero_result(problem, Status.INFEASIBLE, f"daqp exitflag {flag}", t0, it)
-            note = f"daqp exitflag {flag}, solved by the active-set fallback"
             return _finish(
                 problem,
                 x0,
@@ -322,6 +331,12 @@ def _eqp_step(problem: Problem, x: FloatArray, act: list[int]) -> tuple[FloatArr
         p0 = np.asarray(np.linalg.solve(problem.P, -g), dtype=np.float64)
         return p0, np.zeros(0)
     Aw = problem.A[act]
+    if k == n:
+        # A vertex: no step is left, and the KKT matrix is as ill-conditioned as the rows
+        # are nearly dependent (a position row along an acceleration box's edges), which
+        # made its multipliers round-off and the method cycle; least squares does not.
+        y_v = np.linalg.lstsq(Aw.T, -g, rcond=None)[0]
+        return np.zeros(n), np.asarray(y_v, dtype=np.float64)
     K = np.zeros((n + k, n + k))
     K[:n, :n] = problem.P
     K[:n, n:] = Aw.T
@@ -352,7 +367,12 @@ def refine_active_set(problem: Problem, x: FloatArray, max_steps: int = 30) -> F
     act: list[int] = []
     side: list[bool] = []
     stationary = False
+    seen: set[tuple[tuple[int, ...], bytes]] = set()
     for _ in range(max_steps):
+        key = (tuple(sorted(act)), x.tobytes())
+        if key in seen:
+            return None  # cycling in place at a degenerate vertex: the caller has a fallback
+        seen.add(key)
         try:
             p, y = _eqp_step(problem, x, act)
         except np.linalg.LinAlgError:

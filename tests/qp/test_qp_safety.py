@@ -128,3 +128,29 @@ def test_closed_loop_run_into_a_limit_stays_inside() -> None:
         v = KIN_POS.A @ chi
         assert (v <= KIN_POS.upper + POS_TOL).all() and (v >= KIN_POS.lower - POS_TOL).all()
     assert Status.LIMITED in statuses  # it did reach a limit and was held there
+
+
+def test_a_daqp_refusal_at_a_degenerate_vertex_is_solved_exactly() -> None:
+    # Found by the property above: a configuration pushed 0.5 % past a position row, with an
+    # acceleration box, where that row and the box's edges are nearly dependent. DAQP says
+    # infeasible (exitflag -1) though zero velocity meets every row; the primal active-set
+    # fallback cycled there, so the step came back INFEASIBLE with zero velocity.
+    inside = np.array([0.0, 100.0, 0.6907211981907982, 1.3814423963815965, 0.3453605990953991, 0.0])
+    lim = StepLimits(position=KIN_POS, velocity=KIN_VEL, accel_max=(5.0, 100.0, 5.0, 5.0, 5.0, 5.0))
+    chi = R.push_out(inside, 1.005, KIN_CENTRE)
+    J = kinematics.position_jacobian_chi(PARAMS, chi)
+    request = np.array([35.11964988142908, 54.695614012513275, 0.0])
+    prev = np.array([0.0, 0.0, 1.0, 1.0, 0.0, 0.0])
+    p = build(J, request, chi, prev, 0.015625, lim, plain_weights())
+    res = SOLVERS["daqp"].solve(p)
+    assert res.status is Status.LIMITED, res
+    _assert_safe(KIN_POS, KIN_VEL, chi, res.chi_dot, 0.015625)
+    assert np.abs(res.chi_dot).max() > 0.5  # a real step, not the zero of a refusal
+
+    # Optimal: no feasible point costs less; OSQP's feasible answer is one such point.
+    def cost(x: np.ndarray) -> float:
+        return float(0.5 * x @ p.P @ x + p.q @ x)
+
+    other = make_solver("osqp").solve(p)
+    _assert_safe(KIN_POS, KIN_VEL, chi, other.chi_dot, 0.015625)
+    assert cost(res.chi_dot) <= cost(other.chi_dot) + 1e-9
