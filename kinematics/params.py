@@ -56,7 +56,10 @@ class ManipulatorParams(BaseModel):
 
     Limits: ``theta_max_rad`` per segment (|u_t| = θ_t ≤ θ_max), ``phi_range_rad`` and
     ``d_range_mm`` for the stem, ``stroke_max_mm`` per segment (|q_ti| ≤ limit, mm), and
-    ``motor_speed_max`` per motor (rad/s for rotation, mm/s for feed and sliders).
+    ``motor_speed_max`` per motor (rad/s for rotation, mm/s for feed and sliders);
+    ``motor_accel_rated`` the acceleration each motor's drive is rated and set up for
+    (rad/s², mm/s²: a drive setting the controller knows, not a fitted value), against which
+    the run summary checks the commanded motor accelerations.
 
     Motor map: one rotation motor, one feed motor and two bending sliders per segment, each
     driving an antagonistic pair of backbones (or of backbone groups). ``motor_beta1_rad`` and
@@ -96,6 +99,14 @@ class ManipulatorParams(BaseModel):
         4.0,
         4.0,
         4.0,
+    )
+    motor_accel_rated: tuple[float, float, float, float, float, float] = (
+        20.0,
+        500.0,
+        200.0,
+        200.0,
+        200.0,
+        200.0,
     )
 
     @field_validator("*", mode="before")

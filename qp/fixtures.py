@@ -292,7 +292,7 @@ class Fixture:
         e = e - np.einsum("ki,ki->k", e, g["T"][j])[:, None] * g["T"][j]
         return np.asarray(np.linalg.norm(e, axis=1))
 
-    def path_distance_mm(self, P: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def path_distance_mm(self, P: FloatArray) -> tuple[FloatArray, NDArray[np.intp], FloatArray]:
         """A tube's path: per point the distance to the polyline (mm), the index of the
         nearest segment, and the arc length along the path of the nearest path point (mm)."""
         g = self._geo

@@ -245,6 +245,7 @@ class DaqpSolver:
             # failure is numerical (a degenerate vertex: several nearly dependent rows
             # active at once). The compiled dual active-set method solves it cold; the
             # primal active-set method from zero is the last resort.
+            x0: FloatArray | None
             x0, dflag, dit, _ = solve_dual(
                 problem.P, problem.q, problem.A, problem.l, problem.u,
                 np.zeros(0, dtype=np.int64), 200, 1e-11,

@@ -109,6 +109,7 @@ class RunTrace:
     meas_err_mm: list[float] = field(default_factory=list)
     segment_label: list[str] = field(default_factory=list)
     p_cmd_mm: list[Array] = field(default_factory=list)  # model tip of the commanded χ
+    motors_cmd: list[Array] = field(default_factory=list)  # the motor setpoints sent
 
 
 @dataclass
@@ -416,6 +417,7 @@ def _run_on(
             if rerun_sink is not None:
                 rerun_sink.submit_truth(rec, truth.tip_mm, lambda: truth.backbone_mm)
             trace.p_cmd_mm.append(rec.p_model_mm)
+            trace.motors_cmd.append(rec.motors)
             # The statistics are over the motion proper: a paused or faulted stretch is
             # not tracking (the reference runs on while the robot stands).
             trace.in_window.append(
@@ -553,26 +555,41 @@ def _run_on(
     return RunResult(summary, trace)
 
 
-def smoothness(trace: RunTrace, period_s: float) -> dict[str, float]:
-    """How smooth the command was, from the model tip of the commanded configuration p_k
-    (one per cycle, period T): commanded tip jerk ‖Δ³p‖/T³ (RMS, mm/s³) and acceleration
-    ‖Δ²p‖/T² (max, mm/s²), over the measured window (the approach move excluded)."""
+def smoothness(
+    trace: RunTrace, period_s: float, motor_accel_rated: Array | None = None
+) -> dict[str, Any]:
+    """How smooth the command was, over the measured window (the approach move excluded),
+    from one sample per cycle (period T):
+
+    * the model tip of the commanded configuration p_k: commanded tip jerk ‖Δ³p‖/T³ (RMS,
+      mm/s³) and acceleration ‖Δ²p‖/T² (max, mm/s²);
+    * the motor setpoints sent m_k (compensation included): each motor's largest
+      |Δ²m|/T² (rad/s², mm/s²), and with ``motor_accel_rated`` (the same units) the largest
+      ratio to its rating and the cycles on which any motor's exceeded it.
+    """
+    nan = float("nan")
+    out: dict[str, Any] = {"cmd_jerk_rms_mm_s3": nan, "cmd_accel_max_mm_s2": nan}
     p = np.asarray(trace.p_cmd_mm, dtype=float)
     mask = np.asarray(trace.in_window, dtype=bool)
     if len(p) < 4:
-        return {"cmd_jerk_rms_mm_s3": float("nan"), "cmd_accel_max_mm_s2": float("nan")}
-    jerk = np.linalg.norm(np.diff(p, n=3, axis=0), axis=1) / period_s**3
-    acc = np.linalg.norm(np.diff(p, n=2, axis=0), axis=1) / period_s**2
+        return out
     jm = mask[3:] & mask[:-3]
     am = mask[2:] & mask[:-2]
-    jerk = jerk[jm]
-    acc = acc[am]
+    jerk = (np.linalg.norm(np.diff(p, n=3, axis=0), axis=1) / period_s**3)[jm]
+    acc = (np.linalg.norm(np.diff(p, n=2, axis=0), axis=1) / period_s**2)[am]
     if jerk.size == 0 or acc.size == 0:
-        return {"cmd_jerk_rms_mm_s3": float("nan"), "cmd_accel_max_mm_s2": float("nan")}
-    return {
-        "cmd_jerk_rms_mm_s3": float(np.sqrt(np.mean(jerk**2))),
-        "cmd_accel_max_mm_s2": float(acc.max()),
-    }
+        return out
+    out["cmd_jerk_rms_mm_s3"] = float(np.sqrt(np.mean(jerk**2)))
+    out["cmd_accel_max_mm_s2"] = float(acc.max())
+    if len(trace.motors_cmd) == len(p):
+        m_acc = np.abs(np.diff(np.asarray(trace.motors_cmd, dtype=float), n=2, axis=0))[am]
+        m_acc /= period_s**2
+        out["cmd_motor_accel_max"] = [round(float(a), 3) for a in m_acc.max(axis=0)]
+        if motor_accel_rated is not None:
+            ratio = m_acc / np.asarray(motor_accel_rated, dtype=float)
+            out["cmd_motor_accel_ratio_max"] = float(ratio.max())
+            out["cmd_motor_accel_over_cycles"] = int((ratio.max(axis=1) > 1.0).sum())
+    return out
 
 
 def _share(n: int, total: int) -> float:
@@ -614,7 +631,9 @@ def summarise(
         "period_ms": sc.controller.period_ms,
         "error_mm": {"true": _stats(err_w), "measured": _stats(trace.meas_err_mm)},
         "violations": {k: int(v) for k, v in sorted(st.violations.items())},
-        "smoothness": smoothness(trace, sc.controller.period_ms * 1e-3),
+        "smoothness": smoothness(
+            trace, sc.controller.period_ms * 1e-3, np.asarray(loop.params.motor_accel_rated)
+        ),
         "qp": {
             "status_counts": dict(sorted(st.status_counts.items())),
             "solve_us": {"p50": _pct(st.solve_us, 50), "p99": _pct(st.solve_us, 99)},

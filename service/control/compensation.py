@@ -9,6 +9,12 @@ direction of motion, with a small deadband so that noise does not flip the direc
 
 The offset o slews at a bounded rate instead of jumping, so a direction change cannot
 exceed a motor's speed limit: the loop reserves ``rate_mm_s`` of each slider's speed for it.
+At a bounded rate alone its speed still jumps (0 → ±rate, ±rate → ∓rate in one cycle: at
+2 mm/s and 2 ms, 1000-2000 mm/s², ten times a slider's rated 200 mm/s²). With
+``accel_mm_s2`` set, the offset's speed v moves at most a·dt per cycle toward the fastest
+speed that can still stop at the target, v* = sign(e)·min(rate, ≈√(2 a |e|)), e = target − o
+(the discrete form: what n cycles of braking by a·dt cover): a trapezoidal (or triangular)
+move of the offset, its acceleration within a on every cycle, arrival included.
 
 The estimate is imperfect by design (a configuration value, typically 70-90 % of the true
 play): the residual error is part of the open-loop error budget, as on the real robot.
@@ -34,13 +40,15 @@ class BacklashCompensationParams:
     """``width_mm`` estimated play per bending slider (mm, 0 disables), or ``widths_mm``
     one per slider (e.g. from service.control.calibration);
     ``deadband_mm_s`` slider speed below which the direction is kept (mm/s);
-    ``rate_mm_s`` the fastest the offset may change (mm/s). ``width_mm`` and ``rate_mm_s``
-    come from the scenario ([compensation]; no default here)."""
+    ``rate_mm_s`` the fastest the offset may change (mm/s); ``accel_mm_s2`` the largest
+    acceleration of the offset (mm/s²; None: its speed may jump). ``width_mm``, ``rate_mm_s``
+    and ``accel_mm_s2`` come from the scenario ([compensation]; no default here)."""
 
     width_mm: float
     rate_mm_s: float
     deadband_mm_s: float = 0.02
     widths_mm: tuple[float, float, float, float] | None = None
+    accel_mm_s2: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.width_mm) and self.width_mm >= 0.0):
@@ -51,6 +59,12 @@ class BacklashCompensationParams:
             )
         if not (math.isfinite(self.rate_mm_s) and self.rate_mm_s > 0.0):
             raise ValueError(f"backlash.rate_mm_s must be finite and > 0, got {self.rate_mm_s!r}")
+        if self.accel_mm_s2 is not None and not (
+            math.isfinite(self.accel_mm_s2) and self.accel_mm_s2 > 0.0
+        ):
+            raise ValueError(
+                f"backlash.accel_mm_s2 must be finite and > 0, got {self.accel_mm_s2!r}"
+            )
         if self.widths_mm is not None and (
             len(self.widths_mm) != 4
             or not all(math.isfinite(w) and 0.0 <= w <= 5.0 for w in self.widths_mm)
@@ -82,6 +96,7 @@ class BacklashCompensator:
     # arithmetic of four sliders.
     _direction: list[float] = field(default_factory=lambda: [0.0] * 6)
     _offset: list[float] = field(default_factory=lambda: [0.0] * 6)
+    _speed: list[float] = field(default_factory=lambda: [0.0] * 6)
 
     @property
     def direction(self) -> Array:
@@ -96,7 +111,11 @@ class BacklashCompensator:
         widths = self.params.per_slider_mm
         if max(widths) == 0.0:
             return motors
-        step = self.params.rate_mm_s * dt_s
+        rate = self.params.rate_mm_s
+        step = rate * dt_s
+        accel = self.params.accel_mm_s2
+        dv = 0.0 if accel is None else accel * dt_s
+        speed = self._speed
         band = self.params.deadband_mm_s
         rates = motor_rates.tolist()
         direction = self._direction
@@ -107,5 +126,21 @@ class BacklashCompensator:
             elif rates[i] < -band:
                 direction[i] = -1.0
             target = 0.5 * widths[k] * direction[i]
-            offset[i] += min(max(target - offset[i], -step), step)
+            if accel is None:
+                offset[i] += min(max(target - offset[i], -step), step)
+                continue
+            e = target - offset[i]
+            # The fastest speed n·dv from which n cycles of −dv stop within |e|
+            # (dv·dt·n(n+1)/2 = |e|): the discrete form of √(2 a |e|).
+            n = 0.5 * (math.sqrt(1.0 + 8.0 * abs(e) / (dv * dt_s)) - 1.0)
+            v_stop = min(rate, n * dv)
+            v_want = v_stop if e > 0.0 else -v_stop
+            v_arrive = e / dt_s
+            if abs(v_arrive - speed[i]) <= dv and abs(v_arrive) <= dv:
+                # The target is one cycle's reach away at a speed that can stop next cycle.
+                offset[i], speed[i] = target, 0.0
+                continue
+            v = speed[i] + min(max(v_want - speed[i], -dv), dv)
+            offset[i] += v * dt_s
+            speed[i] = v
         return np.asarray(motors, dtype=float) + np.array(offset)
