@@ -23,16 +23,22 @@ calibration could do better): what is left is the controller's own error.
 Laws (each spelled out here, so the table does not change with the defaults): ``ours``
 (the QP law with online identification, its nominal fallback and the smoothed correction,
 ``estimator.identify = true``, ``estimator.id_fallback = "nominal"``,
-``estimator.smooth_hz = 20``: today's defaults), ``ours-none`` (the same with the no-lead
-fallback ``id_fallback = "none"``), ``paper`` (the paper's law, controller.type = paper at
-20 ms) and ``nominal`` (ours with the fixed 3.5 Hz / 0.15 model, smoothed: identify = false),
-``former`` (the defaults before issue 20's second pass: the fixed model, no smoothing) and
+``estimator.smooth_hz = 20``, the backlash offset's acceleration bound
+``compensation.accel_mm_s2 = 100``: today's defaults), ``ours-none`` (the same with the
+no-lead fallback ``id_fallback = "none"``), ``ours-step`` (ours with the offset's speed
+stepping, ``accel_mm_s2 = 0``, as before the sixth session), ``paper`` (the paper's law,
+controller.type = paper at 20 ms, the same compensation as ours) and ``nominal`` (ours with
+the fixed 3.5 Hz / 0.15 model, smoothed: identify = false), ``former`` (the defaults before
+issue 20's second pass: the fixed model, no smoothing, the stepping offset) and
 ``defaults`` (the scenario as it is, whatever the schema's defaults are).
 
 Prints the seed list, one line per run as it ends, then the table (true tip error mean/max
-in mm, violations, commanded tip jerk RMS in mm/s³) and the targets: ours mean ≤ 0.30 mm and
-max ≤ 1.2 mm, at least 2× better mean than the paper's law, zero violations; the jerk
-target (≤ 1/5 of 242,000 mm/s³, the closed-loop cube before issue 20) on the 100 g plant.
+in mm, violations, commanded tip jerk RMS in mm/s³, the largest commanded motor
+acceleration as a share of its rating, ``ManipulatorParams.motor_accel_rated``) and the
+targets: ours mean ≤ 0.30 mm and max ≤ 1.2 mm, at least 2× better mean than the paper's
+law, zero violations, no cycle with a motor commanded above its rated acceleration; the
+jerk target (≤ 1/5 of 242,000 mm/s³, the closed-loop cube before issue 20) on the 100 g
+plant.
 Exit status 0; 1 with ``--strict`` when a target is missed. Not a timed test.
 """
 
@@ -69,16 +75,19 @@ TARGET_MEAN_MM = 0.30
 TARGET_MAX_MM = 1.2
 TARGET_RATIO = 2.0
 
+_OURS = [
+    "estimator.identify=true",
+    "estimator.smooth_hz=20",
+    "estimator.id_fallback=nominal",
+    "compensation.accel_mm_s2=100",
+]
 LAW_SETS: dict[str, list[str]] = {
-    "ours": ["estimator.identify=true", "estimator.smooth_hz=20", "estimator.id_fallback=nominal"],
-    "ours-none": [
-        "estimator.identify=true",
-        "estimator.smooth_hz=20",
-        "estimator.id_fallback=none",
-    ],
-    "paper": ["controller.type=paper", "controller.period_ms=20"],
-    "nominal": ["estimator.identify=false", "estimator.smooth_hz=20"],
-    "former": ["estimator.identify=false", "estimator.smooth_hz=0"],
+    "ours": _OURS,
+    "ours-none": [*_OURS[:2], "estimator.id_fallback=none", _OURS[3]],
+    "ours-step": [*_OURS[:3], "compensation.accel_mm_s2=0"],
+    "paper": ["controller.type=paper", "controller.period_ms=20", _OURS[3]],
+    "nominal": ["estimator.identify=false", "estimator.smooth_hz=20", _OURS[3]],
+    "former": ["estimator.identify=false", "estimator.smooth_hz=0", "compensation.accel_mm_s2=0"],
     "defaults": [],
 }
 
@@ -172,6 +181,8 @@ def run_one(job: tuple[dict[str, Any], str, dict[str, Any] | None]) -> dict[str,
         "max_mm": round(err["max"], 3),
         "violations": int(sum(s["violations"].values())),
         "jerk_rms_mm_s3": round(s["smoothness"]["cmd_jerk_rms_mm_s3"]),
+        "motor_accel_ratio": round(s["smoothness"].get("cmd_motor_accel_ratio_max", math.nan), 2),
+        "motor_accel_over_cycles": s["smoothness"].get("cmd_motor_accel_over_cycles", 0),
         "state": s["state"],
         "faults": [f["reason"] for f in s["faults"]],
         "identified_hz": ident.get("natural_frequency_hz"),
@@ -199,6 +210,11 @@ def check(plants: list[dict[str, Any]], rows: list[dict[str, Any]]) -> list[str]
             misses.append(f"{tag}: max {ours['max_mm']} mm > {TARGET_MAX_MM} mm")
         if ours["violations"]:
             misses.append(f"{tag}: {ours['violations']} violations")
+        if ours["motor_accel_over_cycles"]:
+            misses.append(
+                f"{tag}: a motor commanded above its rated acceleration on "
+                f"{ours['motor_accel_over_cycles']} cycles (up to {ours['motor_accel_ratio']}×)"
+            )
         if paper is not None:
             ratio = paper["mean_mm"] / ours["mean_mm"] if ours["mean_mm"] > 0 else math.inf
             if not ratio >= TARGET_RATIO:
@@ -217,8 +233,8 @@ def table(plants: list[dict[str, Any]], rows: list[dict[str, Any]], laws: list[s
     head = "| seed | load g | ζ | latency ms | backlash mm | error scale | registration mm |"
     rule = "|---|---|---|---|---|---|---|"
     for law in laws:
-        head += f" {law} mean/max mm | {law} viol. | {law} jerk RMS mm/s³ |"
-        rule += "---|---|---|"
+        head += f" {law} mean/max mm | {law} viol. | {law} jerk RMS mm/s³ | {law} accel/rated |"
+        rule += "---|---|---|---|"
     lines = [head, rule]
     for p in plants:
         line = (
@@ -228,12 +244,12 @@ def table(plants: list[dict[str, Any]], rows: list[dict[str, Any]], laws: list[s
         for law in laws:
             r = by.get((p["seed"], law))
             if r is None:
-                line += " — | — | — |"
+                line += " — | — | — | — |"
                 continue
             state = "" if r["state"] == "ENABLED" else f" ({r['state']})"
             line += (
                 f" {r['mean_mm']:.2f} / {r['max_mm']:.2f}{state} | {r['violations']} | "
-                f"{r['jerk_rms_mm_s3']:,} |"
+                f"{r['jerk_rms_mm_s3']:,} | {r['motor_accel_ratio']:.2f} |"
             )
         lines.append(line)
     return "\n".join(lines)
@@ -244,7 +260,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="3 plants (0, 100, 200 g)")
     ap.add_argument("--seeds", help="comma-separated seeds (default: the printed list)")
     ap.add_argument(
-        "--laws", default="ours,paper", help="of ours, ours-none, paper, nominal, former, defaults"
+        "--laws",
+        default="ours,paper",
+        help="of ours, ours-none, ours-step, paper, nominal, former, defaults",
     )
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
     ap.add_argument("--json", help="write the rows and the misses to this file")

@@ -366,7 +366,7 @@ def estimator_params(sc: Scenario) -> EstimatorParams:
 def compensation_params(sc: Scenario) -> BacklashCompensationParams:
     c = sc.compensation
     return BacklashCompensationParams(
-        width_mm=c.backlash_mm, rate_mm_s=c.rate_mm_s, accel_mm_s2=c.accel_mm_s2
+        width_mm=c.backlash_mm, rate_mm_s=c.rate_mm_s, accel_mm_s2=c.accel_mm_s2 or None
     )
 
 

@@ -168,14 +168,14 @@ class CompensationSection(_Section):
     (drivers.sim.ActuationCompensation; nominal parameters only, so it is approximate on
     the true robot); ``backlash_mm`` the estimated play per bending slider (mm; 0
     disables), ``rate_mm_s`` how fast its offset may slew (mm/s), ``accel_mm_s2`` how fast
-    that slew may start and stop (mm/s²; unset: at once); ``identify``: measure
+    that slew may start and stop (mm/s²; 0: at once); ``identify``: measure
     each slider's hysteresis with the tracker before the run (service.control.calibration) and
     compensate ``identify_fraction`` of it instead of ``backlash_mm``."""
 
     elongation: bool = True
     backlash_mm: float = Field(0.0, ge=0.0, le=5.0)
     rate_mm_s: float = Field(2.0, gt=0.0)
-    accel_mm_s2: float | None = Field(None, gt=0.0)
+    accel_mm_s2: float = Field(100.0, ge=0.0)
     identify: bool = False
     identify_fraction: float = Field(0.8, gt=0.0, le=1.0)
 

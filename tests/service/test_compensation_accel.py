@@ -51,6 +51,11 @@ def test_the_bound_is_validated() -> None:
 
     with pytest.raises(ScenarioError, match=r"compensation\.accel_mm_s2"):
         load.scenario_from_dict({"compensation": {"accel_mm_s2": -1.0}})
+    from service.config.build import compensation_params
+
+    assert compensation_params(load.scenario_from_dict({})).accel_mm_s2 == 100.0
+    off = load.scenario_from_dict({"compensation": {"accel_mm_s2": 0.0}})
+    assert compensation_params(off).accel_mm_s2 is None  # 0: the speed may step
 
 
 def test_the_summary_counts_motor_accelerations_above_the_rating() -> None:
