@@ -37,7 +37,7 @@ from kinematics.forward import (
     tip_rotation_chi,
 )
 from kinematics.ik import IKResult, rest_configuration, solve_ik
-from kinematics.limits import LinearRows, limit_rows, motor_speed_rows
+from kinematics.limits import LinearRows, chi_accel_box, limit_rows, motor_speed_rows
 from kinematics.params import ManipulatorParams
 from kinematics.workspace import default_cube_center_mm
 
@@ -55,6 +55,7 @@ __all__ = [
     "backbone_displacements_chi",
     "backbone_points",
     "backbone_points_chi",
+    "chi_accel_box",
     "chi_from_motors",
     "chi_jacobian_of_psi",
     "chi_to_psi",

@@ -16,7 +16,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from kinematics.actuation import actuation_matrix, motor_matrix
 from kinematics.params import ManipulatorParams
@@ -89,3 +89,24 @@ def motor_speed_rows(params: ManipulatorParams) -> LinearRows:
         "speed_seg2_b",
     )
     return LinearRows(names, M, -v, v)
+
+
+def chi_accel_box(params: ManipulatorParams, motor_budget: ArrayLike) -> NDArray[np.float64]:
+    """A box on χ̈ (6,) (rad/s² and mm/s², χ's units per s²) inside which every motor's
+    acceleration |M χ̈|_k stays within ``motor_budget``_k (rad/s², mm/s²).
+
+    Each motor's budget is split over the coordinates it moves in proportion to their
+    weight |M_kj|: b_j = min over the motors k that coordinate j moves of
+    budget_k / Σ_j' |M_kj'|, so Σ_j |M_kj| b_j ≤ budget_k for every k. Conservative where
+    a motor moves several coordinates (a segment-2 slider moves all four bending
+    coordinates: b = budget / (4 · 1.909 mm/rad)), exact where it moves one."""
+    M = np.abs(motor_matrix(params))
+    budget = np.asarray(motor_budget, dtype=float)
+    if budget.shape != (M.shape[0],) or not (np.isfinite(budget).all() and (budget > 0).all()):
+        raise ValueError(f"motor_budget must be {M.shape[0]} finite values > 0, got {budget!r}")
+    per_unit = budget / M.sum(axis=1)  # (motors,)
+    box = np.full(M.shape[1], np.inf)
+    for j in range(M.shape[1]):
+        moved = M[:, j] > 0.0
+        box[j] = per_unit[moved].min()
+    return box

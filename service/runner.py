@@ -588,7 +588,8 @@ def smoothness(
         if motor_accel_rated is not None:
             ratio = m_acc / np.asarray(motor_accel_rated, dtype=float)
             out["cmd_motor_accel_ratio_max"] = float(ratio.max())
-            out["cmd_motor_accel_over_cycles"] = int((ratio.max(axis=1) > 1.0).sum())
+            # (a bound met exactly, in floating point, is not above the rating)
+            out["cmd_motor_accel_over_cycles"] = int((ratio.max(axis=1) > 1.0 + 1e-9).sum())
     return out
 
 

@@ -447,20 +447,39 @@ def controller_law(sc: Scenario) -> PaperParams | QPLawParams:
     return QPLawParams(c.gain_1_s, c.max_correction_mm_s, c.solver, lead, lead2)
 
 
-def accel_limits(sc: Scenario) -> np.ndarray | None:
+#: The share of each motor's rated acceleration the QP law's derived bound may use: the
+#: elongation compensation scales the sliders' commands by a few per cent beyond M χ.
+ACCEL_RATING_SHARE = 0.95
+
+
+def accel_limits(sc: Scenario, params: ManipulatorParams) -> np.ndarray | None:
+    """The QP law's bound on χ̈ (6,), or None (see LimitsSection)."""
     lim = sc.limits
-    if lim.accel_max_rad_s2 is None and lim.accel_max_mm_s2 is None:
+    if lim.accel_max_rad_s2 is not None or lim.accel_max_mm_s2 is not None:
+        rad = lim.accel_max_rad_s2 if lim.accel_max_rad_s2 is not None else 1e6
+        mm = lim.accel_max_mm_s2 if lim.accel_max_mm_s2 is not None else 1e6
+        return np.array([rad, mm, rad, rad, rad, rad])
+    if not lim.accel_from_motors:
         return None
-    rad = lim.accel_max_rad_s2 if lim.accel_max_rad_s2 is not None else 1e6
-    mm = lim.accel_max_mm_s2 if lim.accel_max_mm_s2 is not None else 1e6
-    return np.array([rad, mm, rad, rad, rad, rad])
+    rated = np.array(params.motor_accel_rated, dtype=float)
+    budget = ACCEL_RATING_SHARE * rated
+    c = sc.compensation
+    if (c.backlash_mm > 0.0 or c.identify) and c.accel_mm_s2 > 0.0:
+        budget[2:] -= c.accel_mm_s2  # the offset's share of each slider's rating
+        if (budget[2:] <= 0.0).any():
+            raise ScenarioError(
+                f"compensation.accel_mm_s2 = {c.accel_mm_s2:g} mm/s² leaves the controller no "
+                f"slider acceleration: the sliders are rated {rated[2:].min():g} mm/s² "
+                f"(limits.accel_from_motors uses {ACCEL_RATING_SHARE:.0%} of it)"
+            )
+    return kinematics.chi_accel_box(params, budget)
 
 
 def make_controller(sc: Scenario, params: ManipulatorParams) -> Controller:
     law = controller_law(sc)
     if isinstance(law, PaperParams):
         return PaperController(params, law)
-    return QPController(params, law, qp_weights(sc, params), accel_limits(sc))
+    return QPController(params, law, qp_weights(sc, params), accel_limits(sc, params))
 
 
 def fixture_set(fixtures: list[FixtureSection], params: ManipulatorParams) -> FixtureSet | None:

@@ -64,14 +64,19 @@ class _Section(BaseModel):
 class LimitsSection(_Section):
     """Hard limits (override the manipulator's). ``theta_max_deg`` per segment (deg, one
     value for both or two); ``stroke_max_mm`` per segment (mm); ``n_sides`` of the polygon
-    inscribed in |u| ≤ θ_max; ``accel_max_rad_s2``/``accel_max_mm_s2``: optional bound on
-    |χ̇ − χ̇_prev|/dt for the bending and rotation (rad/s²) and feed (mm/s²) coordinates."""
+    inscribed in |u| ≤ θ_max; ``accel_max_rad_s2``/``accel_max_mm_s2``: a bound on
+    |χ̇ − χ̇_prev|/dt for the bending and rotation (rad/s²) and feed (mm/s²) coordinates;
+    unset, with ``accel_from_motors`` (the default) the QP law's bound is derived from the
+    motors' rated accelerations (``ManipulatorParams.motor_accel_rated``, 95 % of it, less
+    the backlash offset's ``compensation.accel_mm_s2`` on the sliders:
+    ``kinematics.chi_accel_box``), so its commands stay within every motor's rating."""
 
     theta_max_deg: float | list[float] | None = None
     stroke_max_mm: list[float] | None = None
     n_sides: int = Field(16, ge=4, le=64)
     accel_max_rad_s2: float | None = Field(None, gt=0.0)
     accel_max_mm_s2: float | None = Field(None, gt=0.0)
+    accel_from_motors: bool = True
 
 
 class ControllerSection(_Section):

@@ -3,6 +3,8 @@ more than a·dt in a cycle, it never exceeds the rate, and it still arrives at �
 the bound a reversal makes its speed jump (the figure that made the bound necessary); and
 the run summary reports the commanded motor accelerations against the motors' ratings."""
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -72,3 +74,57 @@ def test_the_summary_counts_motor_accelerations_above_the_rating() -> None:
     assert s["cmd_motor_accel_ratio_max"] > 1.5  # the switch-on cycle and the 300 mm/s²
     assert s["cmd_motor_accel_over_cycles"] >= 4
     assert s["cmd_motor_accel_max"][0] == 0.0
+
+
+def test_the_derived_acceleration_box_keeps_every_motor_within_its_budget() -> None:
+    import kinematics
+
+    params = kinematics.ManipulatorParams()
+    budget = np.array([19.0, 475.0, 90.0, 90.0, 90.0, 90.0])
+    box = kinematics.chi_accel_box(params, budget)
+    M = kinematics.motor_matrix(params)
+    # The worst χ̈ in the box for motor k has the signs of row k: every corner is covered.
+    worst = np.abs(M) @ box
+    assert (worst <= budget * (1 + 1e-12)).all()
+    # and it is tight on at least one motor per coordinate group (not needlessly small)
+    assert np.isclose(worst, budget).any()
+    assert box[1] == pytest.approx(475.0)  # the feed moves alone: exact
+    with pytest.raises(ValueError, match="motor_budget"):
+        kinematics.chi_accel_box(params, np.array([1.0, 1.0, 1.0, 1.0, 1.0, -1.0]))
+
+
+def test_a_loaded_run_commands_no_motor_above_its_rating_at_the_defaults() -> None:
+    from service import runner
+    from service.config import load
+
+    line = [[0.0, 0.0, 190.0], [30.0, 0.0, 190.0], [30.0, 30.0, 200.0], [0.0, 0.0, 190.0]]
+
+    def run(extra: dict[str, Any]) -> dict[str, Any]:
+        data = {
+            "controller": {"loop": "closed"},
+            "plant": {"tip_load_g": 100.0},
+            "compensation": {"identify": True, **extra.get("compensation", {})},
+            "limits": extra.get("limits", {}),
+            "trajectory": {"kind": "waypoints", "waypoints_mm": line, "v_max_mm_s": 10.0},
+        }
+        summary = runner.run_scenario(load.scenario_from_dict(data, "accel")).summary
+        assert summary["state"] == "ENABLED"
+        return dict(summary["smoothness"])
+
+    s = run({})
+    assert s["cmd_motor_accel_over_cycles"] == 0, s
+    assert s["cmd_motor_accel_ratio_max"] <= 1.0
+    # The same run with the offset stepping and no derived bound: the sliders are commanded
+    # at several times their rating (what the defaults prevent).
+    old = run({"compensation": {"accel_mm_s2": 0.0}, "limits": {"accel_from_motors": False}})
+    assert old["cmd_motor_accel_over_cycles"] > 0
+    assert old["cmd_motor_accel_ratio_max"] > 2.0
+
+
+def test_the_offset_bound_must_leave_the_controller_some_acceleration() -> None:
+    from service.config import build, load
+    from service.config.scenario import ScenarioError
+
+    sc = load.scenario_from_dict({"compensation": {"identify": True, "accel_mm_s2": 190.0}})
+    with pytest.raises(ScenarioError, match=r"compensation\.accel_mm_s2 = 190"):
+        build.accel_limits(sc, build.manipulator_params(sc))
