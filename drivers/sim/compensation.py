@@ -30,8 +30,10 @@ Array = NDArray[np.float64]
 #: The rod mechanics a controller assumes when it is given none: the design estimate of the
 #: first plant (issue 5: 4 sub-arcs, 0.025 mm/N of anchor compliance per rod). Deliberately
 #: not ``PlantParams()``: the simulator's defaults are its true values, which a controller
-#: must not learn (issue 17 changed them; the controller's assumption stayed).
-NOMINAL_ROD_MECHANICS = PlantParams(n_sub_arcs=4, anchor_compliance_mm_N=0.025)
+#: must not learn (issue 17 changed them; the controller's assumption stayed). Every field
+#: the compensation reads is spelled out: E_GPa None is the nominal modulus of
+#: ManipulatorParams (52.5 GPa), not the plant's true one.
+NOMINAL_ROD_MECHANICS = PlantParams(n_sub_arcs=4, anchor_compliance_mm_N=0.025, E_GPa=None)
 
 
 class ActuationCompensation:

@@ -32,8 +32,9 @@ class PlantParams(BaseModel):
 
     Mechanics: ``n_sub_arcs`` constant-curvature sub-arcs per segment (≥ 4; 10 keeps the
     discretisation error at 100 g under 0.05 mm). Each rod is an axial spring
-    k = 1/(L_free/(E A) + ``anchor_compliance_mm_N``) (mm/N); ``E_GPa`` = None takes the
-    nominal modulus. Every statics solve must converge within ``statics_max_iter`` Newton
+    k = 1/(L_free/(E A) + ``anchor_compliance_mm_N``) (mm/N); ``E_GPa`` the rods' true
+    modulus (55 GPa: the top of nitinol's superelastic 50-55 GPa, where the controller's
+    nominal model assumes 52.5), None takes the nominal modulus. Every statics solve must converge within ``statics_max_iter`` Newton
     iterations, or the plant raises :class:`~drivers.sim.mechanics.StaticsNotConverged`.
 
     Stem (``stem_bending``): a clamped tube of the stem's length, ``stem_outer_diameter_mm``
@@ -87,7 +88,7 @@ class PlantParams(BaseModel):
 
     n_sub_arcs: int = Field(10, ge=4, le=64)
     statics_max_iter: int = Field(60, ge=1, le=500)
-    E_GPa: float | None = Field(None, gt=0.0)
+    E_GPa: float | None = Field(55.0, gt=0.0)
     anchor_compliance_mm_N: float = Field(0.003, ge=0.0, le=0.1)
     stem_bending: bool = True
     stem_outer_diameter_mm: float = Field(10.0, gt=0.0, le=30.0)
@@ -116,7 +117,7 @@ class PlantParams(BaseModel):
     guide_friction_coeff: float = Field(0.02, ge=0.0, le=0.5)
     guide_viscous_N_s_mm: float = Field(0.002, ge=0.0, le=1.0)
     rod_friction_coeff: float = Field(0.03, ge=0.0, le=0.5)
-    slider_zero_tol_mm: float = Field(0.05, ge=0.0)
+    slider_zero_tol_mm: float = Field(0.1, ge=0.0)
     motor_tau_s: float = Field(0.015, gt=0.0)
     motor_speed_max: tuple[float, float, float, float, float, float] | None = None
     motor_accel_max: tuple[float, float, float, float, float, float] = (
@@ -139,7 +140,7 @@ class PlantParams(BaseModel):
     E_tol_rel: float = Field(0.03, ge=0.0, lt=0.5)
     rod_diameter_tol_rel: float = Field(0.01, ge=0.0, lt=0.2)
     rod_angle_tol_rad: float = Field(0.005, ge=0.0, lt=0.2)
-    base_offset_tol_mm: float = Field(1.0, ge=0.0)
+    base_offset_tol_mm: float = Field(2.0, ge=0.0)
     base_tilt_tol_rad: float = Field(0.003, ge=0.0, lt=0.2)
 
     max_step_s: float = Field(0.002, gt=0.0, le=0.02)
