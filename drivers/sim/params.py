@@ -34,8 +34,9 @@ class PlantParams(BaseModel):
     discretisation error at 100 g under 0.05 mm). Each rod is an axial spring
     k = 1/(L_free/(E A) + ``anchor_compliance_mm_N``) (mm/N); ``E_GPa`` the rods' true
     modulus (55 GPa: the top of nitinol's superelastic 50-55 GPa, where the controller's
-    nominal model assumes 52.5), None takes the nominal modulus. Every statics solve must converge within ``statics_max_iter`` Newton
-    iterations, or the plant raises :class:`~drivers.sim.mechanics.StaticsNotConverged`.
+    nominal model assumes 52.5), None takes the nominal modulus. Every statics solve must
+    converge within ``statics_max_iter`` Newton iterations, or the plant raises
+    :class:`~drivers.sim.mechanics.StaticsNotConverged`.
 
     Stem (``stem_bending``): a clamped tube of the stem's length, ``stem_outer_diameter_mm``
     × ``stem_wall_mm``, modulus ``stem_E_GPa``, Poisson ratio ``stem_poisson``, bending and
