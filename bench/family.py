@@ -25,11 +25,12 @@ Laws (each spelled out here, so the table does not change with the defaults): ``
 ``estimator.identify = true``, ``estimator.id_fallback = "nominal"``,
 ``estimator.smooth_hz = 20``, the backlash offset's acceleration bound
 ``compensation.accel_mm_s2 = 100``: today's defaults), ``ours-none`` (the same with the
-no-lead fallback ``id_fallback = "none"``), ``ours-step`` (ours with the offset's speed
-stepping, ``accel_mm_s2 = 0``, as before the sixth session), ``paper`` (the paper's law,
+no-lead fallback ``id_fallback = "none"``), ``ours-step`` (ours without this session's
+acceleration bounds: the offset's speed stepping, ``accel_mm_s2 = 0``, and no χ̈ bound,
+``limits.accel_from_motors = false``: the fifth session's defaults), ``paper`` (the paper's law,
 controller.type = paper at 20 ms, the same compensation as ours) and ``nominal`` (ours with
 the fixed 3.5 Hz / 0.15 model, smoothed: identify = false), ``former`` (the defaults before
-issue 20's second pass: the fixed model, no smoothing, the stepping offset) and
+issue 20's second pass: the fixed model, no smoothing, the stepping offset, no χ̈ bound) and
 ``defaults`` (the scenario as it is, whatever the schema's defaults are).
 
 Prints the seed list, one line per run as it ends, then the table (true tip error mean/max
@@ -84,10 +85,15 @@ _OURS = [
 LAW_SETS: dict[str, list[str]] = {
     "ours": _OURS,
     "ours-none": [*_OURS[:2], "estimator.id_fallback=none", _OURS[3]],
-    "ours-step": [*_OURS[:3], "compensation.accel_mm_s2=0"],
+    "ours-step": [*_OURS[:3], "compensation.accel_mm_s2=0", "limits.accel_from_motors=false"],
     "paper": ["controller.type=paper", "controller.period_ms=20", _OURS[3]],
     "nominal": ["estimator.identify=false", "estimator.smooth_hz=20", _OURS[3]],
-    "former": ["estimator.identify=false", "estimator.smooth_hz=0", "compensation.accel_mm_s2=0"],
+    "former": [
+        "estimator.identify=false",
+        "estimator.smooth_hz=0",
+        "compensation.accel_mm_s2=0",
+        "limits.accel_from_motors=false",
+    ],
     "defaults": [],
 }
 

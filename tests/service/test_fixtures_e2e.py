@@ -26,8 +26,9 @@ def test_scenario_1_keeps_the_body_behind_the_plane() -> None:
     assert pen["commanded_estimate"] <= 0.01
     # The true tip and backbone are held only as well as the estimate tracks them: past the
     # plane by no more than the largest tracking error seen away from it, and (measured
-    # 0.864 / 0.872 mm in these 45 s on issue 17's recalibrated plant; 0.45 before it, when
-    # this was checked against the mean error) not by much more than that.
+    # 0.596 / 0.613 mm in these 45 s on the second recalibration, 0.864 / 0.872 mm on the
+    # first, 0.45 before it, when this was checked against the mean error) not by much more
+    # than that.
     for key in ("true_tip", "true_backbone"):
         assert pen[key] <= f["error_off_fixture_mm"]["max"], key
         assert pen[key] <= 1.5, key
