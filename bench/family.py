@@ -3,6 +3,9 @@
     .venv/bin/python bench/family.py                   # 7 plants × 2 laws, 2 processes
     .venv/bin/python bench/family.py --quick           # 3 plants (0, 100, 200 g)
     .venv/bin/python bench/family.py --laws ours,paper,nominal --json out.json
+    .venv/bin/python bench/family.py --laws ours --set compensation.identify=false
+
+``--set K=V`` (repeatable) is applied to every law after its own settings.
 
 Each plant comes from one seed of the printed seed list: the seed draws the tip damping
 (0.05-0.3), the tracker latency (10-40 ms), the slider backlash (0.1-0.4 mm), the
@@ -173,9 +176,12 @@ def exact_one(plant: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def run_one(job: tuple[dict[str, Any], str, dict[str, Any] | None]) -> dict[str, Any]:
-    plant, law, reg = job
-    sc = load_scenario(SCENARIO, overrides(plant) + registration_sets(reg) + LAW_SETS[law])
+def run_one(
+    job: tuple[dict[str, Any], str, dict[str, Any] | None, tuple[str, ...]],
+) -> dict[str, Any]:
+    plant, law, reg, extra = job
+    sets = overrides(plant) + registration_sets(reg) + LAW_SETS[law] + list(extra)
+    sc = load_scenario(SCENARIO, sets)
     t0 = time.perf_counter()
     s = run_scenario(sc).summary
     err = s["error_mm"]["true"]
@@ -271,6 +277,13 @@ def main(argv: list[str] | None = None) -> int:
         help="of ours, ours-none, ours-step, paper, nominal, former, defaults",
     )
     ap.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1))
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="K=V",
+        help="a scenario override applied to every law after its own (repeatable)",
+    )
     ap.add_argument("--json", help="write the rows and the misses to this file")
     ap.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
     ap.add_argument(
@@ -303,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
         seeds = QUICK_SEEDS if args.quick else SEEDS
     plants = [plant_of(s) for s in seeds]
     print(f"seeds: {', '.join(str(s) for s in seeds)}", flush=True)
+    if args.set:
+        print(f"every law with: {' '.join('--set ' + x for x in args.set)}", flush=True)
     for p in plants:
         print(json.dumps(p), flush=True)
     t0 = time.perf_counter()
@@ -317,7 +332,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.exact_registration:
             for reg in map(exact_one, plants):
                 regs[reg["seed"]] = reg
-        jobs = [(p, law, regs[p["seed"]]) for p in plants for law in laws]
+        extra = tuple(args.set)
+        jobs = [(p, law, regs[p["seed"]], extra) for p in plants for law in laws]
         for row in pool.map(run_one, jobs):
             rows.append(row)
             print(json.dumps(row), flush=True)
