@@ -46,9 +46,9 @@ class BacklashCompensationParams:
 
     width_mm: float
     rate_mm_s: float
+    accel_mm_s2: float | None
     deadband_mm_s: float = 0.02
     widths_mm: tuple[float, float, float, float] | None = None
-    accel_mm_s2: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.width_mm) and self.width_mm >= 0.0):

@@ -175,7 +175,8 @@ def test_manufacturing_errors_are_seeded_and_bounded() -> None:
     assert a == b and a != c
     p = PlantParams()
     assert abs(a["L1_mm"] / NOMINAL.L1_mm - 1) <= p.length_tol_rel
-    assert abs(a["E_GPa"] / NOMINAL.E_GPa - 1) <= p.E_tol_rel
+    assert p.E_GPa is not None  # the true modulus, drawn around (not the nominal's)
+    assert abs(a["E_GPa"] / p.E_GPa - 1) <= p.E_tol_rel
     assert max(abs(x) for x in a["base_offset_mm"]) <= p.base_offset_tol_mm
     ideal = SimulatedRobot(NOMINAL, PlantParams(error_scale=0.0), seed=3).describe()
     assert ideal["L1_mm"] == NOMINAL.L1_mm and ideal["base_offset_mm"] == [0.0, 0.0, 0.0]
