@@ -62,7 +62,8 @@ class PlantParams(BaseModel):
     ``rod_friction_coeff`` (fraction of the load lost to friction); ``slider_zero_tol_mm``
     homing error. All motors:
     first-order lag ``motor_tau_s``, velocity limit ``motor_speed_max`` (None = nominal) and
-    acceleration limit ``motor_accel_max`` (rad/s² for rotation, mm/s² otherwise).
+    acceleration limit ``motor_accel_max`` (rad/s² for rotation, mm/s² otherwise; None =
+    the drives' rating, ``ManipulatorParams.motor_accel_rated``).
 
     Dynamics: the shape follows its static equilibrium as a second-order system with
     natural frequency √(k/m) (tip stiffness along gravity, Rayleigh moving mass) and
@@ -121,14 +122,7 @@ class PlantParams(BaseModel):
     slider_zero_tol_mm: float = Field(0.1, ge=0.0)
     motor_tau_s: float = Field(0.015, gt=0.0)
     motor_speed_max: tuple[float, float, float, float, float, float] | None = None
-    motor_accel_max: tuple[float, float, float, float, float, float] = (
-        20.0,
-        500.0,
-        200.0,
-        200.0,
-        200.0,
-        200.0,
-    )
+    motor_accel_max: tuple[float, float, float, float, float, float] | None = None
 
     damping_ratio: float = Field(0.15, gt=0.0, le=2.0)
     base_inertia: bool = True
@@ -170,7 +164,7 @@ class PlantParams(BaseModel):
             raise ValueError(
                 f"torsion_stiffness_Nmm_rad must be > 0, got {self.torsion_stiffness_Nmm_rad!r}"
             )
-        if min(self.motor_accel_max) <= 0.0:
+        if self.motor_accel_max is not None and min(self.motor_accel_max) <= 0.0:
             raise ValueError(f"motor_accel_max must be > 0, got {self.motor_accel_max!r}")
         return self
 

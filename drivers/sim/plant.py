@@ -309,10 +309,13 @@ class Plant:
         speed = (
             nominal.motor_speed_max if params.motor_speed_max is None else params.motor_speed_max
         )
+        accel = (
+            nominal.motor_accel_rated if params.motor_accel_max is None else params.motor_accel_max
+        )
         self.transmission = Transmission(
             initial=initial_motors,
             speed_max=np.asarray(speed, dtype=float),
-            accel_max=np.asarray(params.motor_accel_max, dtype=float),
+            accel_max=np.asarray(accel, dtype=float),
             tau_s=params.motor_tau_s,
             backlash_mm=geometry.backlash_mm,
             friction_band_mm=params.friction_band_mm,

@@ -141,7 +141,7 @@ def check_speeds(sc: Scenario) -> None:
     (service.control.compensation): a reserve as large as the limit leaves the controller
     an empty speed range (lower > upper) and every cycle's step fails."""
     c = sc.compensation
-    if not (c.identify or c.backlash_mm > 0.0):
+    if not c.backlash_on:
         return
     params = manipulator_params(sc)
     slider_max = min(params.motor_speed_max[2:])
@@ -464,7 +464,7 @@ def accel_limits(sc: Scenario, params: ManipulatorParams) -> np.ndarray | None:
     rated = np.array(params.motor_accel_rated, dtype=float)
     budget = ACCEL_RATING_SHARE * rated
     c = sc.compensation
-    if (c.backlash_mm > 0.0 or c.identify) and c.accel_mm_s2 > 0.0:
+    if c.backlash_on and c.accel_mm_s2 > 0.0:
         budget[2:] -= c.accel_mm_s2  # the offset's share of each slider's rating
         if (budget[2:] <= 0.0).any():
             raise ScenarioError(

@@ -184,6 +184,11 @@ class CompensationSection(_Section):
     identify: bool = False
     identify_fraction: float = Field(0.8, gt=0.0, le=1.0)
 
+    @property
+    def backlash_on(self) -> bool:
+        """Whether a backlash offset is compensated (identified or given)."""
+        return self.identify or self.backlash_mm > 0.0
+
 
 class TrajectorySection(_Section):
     """``kind``: "cube" (the paper's), "waypoints" (a polyline) or "point" (a line to a point).
