@@ -79,24 +79,16 @@ TARGET_MEAN_MM = 0.30
 TARGET_MAX_MM = 1.2
 TARGET_RATIO = 2.0
 
-_OURS = [
-    "estimator.identify=true",
-    "estimator.smooth_hz=20",
-    "estimator.id_fallback=nominal",
-    "compensation.accel_mm_s2=100",
-]
+_IDENTIFY = ["estimator.identify=true", "estimator.smooth_hz=20"]
+_OFFSET_BOUND = "compensation.accel_mm_s2=100"
+_NO_BOUNDS = ["compensation.accel_mm_s2=0", "limits.accel_from_motors=false"]
 LAW_SETS: dict[str, list[str]] = {
-    "ours": _OURS,
-    "ours-none": [*_OURS[:2], "estimator.id_fallback=none", _OURS[3]],
-    "ours-step": [*_OURS[:3], "compensation.accel_mm_s2=0", "limits.accel_from_motors=false"],
-    "paper": ["controller.type=paper", "controller.period_ms=20", _OURS[3]],
-    "nominal": ["estimator.identify=false", "estimator.smooth_hz=20", _OURS[3]],
-    "former": [
-        "estimator.identify=false",
-        "estimator.smooth_hz=0",
-        "compensation.accel_mm_s2=0",
-        "limits.accel_from_motors=false",
-    ],
+    "ours": [*_IDENTIFY, "estimator.id_fallback=nominal", _OFFSET_BOUND],
+    "ours-none": [*_IDENTIFY, "estimator.id_fallback=none", _OFFSET_BOUND],
+    "ours-step": [*_IDENTIFY, "estimator.id_fallback=nominal", *_NO_BOUNDS],
+    "paper": ["controller.type=paper", "controller.period_ms=20", _OFFSET_BOUND],
+    "nominal": ["estimator.identify=false", "estimator.smooth_hz=20", _OFFSET_BOUND],
+    "former": ["estimator.identify=false", "estimator.smooth_hz=0", *_NO_BOUNDS],
     "defaults": [],
 }
 
