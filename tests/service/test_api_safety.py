@@ -28,12 +28,21 @@ from service.api.client import ApiError, Client, MotionError
 from service.api.server import check_port_file
 
 
+STALE_S = 0.5
+
+
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
     # A short move deadline margin, so a move whose clock ran on while paused would FAULT.
+    # A stream goes stale after 0.5 s (default 0.1 s): on a busy CI machine the flood
+    # below has seen a 0.1 s gap between two applied targets, which released its claim.
     srv = start_server(
         tmp_path_factory.mktemp("srv"),
-        ("serve.move_timeout_margin_s=0.5", "serve.body_timeout_s=1.0"),
+        (
+            "serve.move_timeout_margin_s=0.5",
+            "serve.body_timeout_s=1.0",
+            f"serve.servo_stale_s={STALE_S}",
+        ),
     )
     yield srv
     srv.stop()
@@ -168,7 +177,7 @@ def test_servo_has_one_owner_a_rate_and_a_stale_release(client: Client) -> None:
     assert second.dropped > 0
     assert client.stats()["servo_targets_dropped"] >= second.dropped
     # Silent for longer than servo_stale_s: the claim is given up, a new client just opens.
-    time.sleep(1.0)
+    time.sleep(STALE_S + 1.0)
     third = client.servo_cp()
     third.close()
     second.close()
