@@ -27,13 +27,17 @@ Laws (each spelled out here, so the table does not change with the defaults): ``
 (the QP law with online identification, its nominal fallback and the smoothed correction,
 ``estimator.identify = true``, ``estimator.id_fallback = "nominal"``,
 ``estimator.smooth_hz = 20``, the backlash offset's acceleration bound
-``compensation.accel_mm_s2 = 100``: today's defaults), ``ours-none`` (the same with the
-no-lead fallback ``id_fallback = "none"``), ``ours-step`` (ours without this session's
+``compensation.accel_mm_s2 = 100``, and the backlash offset following the rod force for the
+announced 100 g, ``compensation.law = "force"``, ``load_g = 100``: the paper scenario as it
+is), ``ours-none`` (the same with the no-lead fallback ``id_fallback = "none"``),
+``ours-motion`` (ours with the offset following the direction of motion,
+``compensation.law = "motion"``: the sixth session's), ``ours-step`` (ours-motion without the
 acceleration bounds: the offset's speed stepping, ``accel_mm_s2 = 0``, and no χ̈ bound,
 ``limits.accel_from_motors = false``: the fifth session's defaults), ``paper`` (the paper's law,
 controller.type = paper at 20 ms, the same compensation as ours) and ``nominal`` (ours with
 the fixed 3.5 Hz / 0.15 model, smoothed: identify = false), ``former`` (the defaults before
-issue 20's second pass: the fixed model, no smoothing, the stepping offset, no χ̈ bound) and
+issue 20's second pass: the fixed model, no smoothing, the stepping offset following the
+motion, no χ̈ bound) and
 ``defaults`` (the scenario as it is, whatever the schema's defaults are).
 
 Prints the seed list, one line per run as it ends, then the table (true tip error mean/max
@@ -82,13 +86,17 @@ TARGET_RATIO = 2.0
 _IDENTIFY = ["estimator.identify=true", "estimator.smooth_hz=20"]
 _OFFSET_BOUND = "compensation.accel_mm_s2=100"
 _NO_BOUNDS = ["compensation.accel_mm_s2=0", "limits.accel_from_motors=false"]
+# The scenario's announced 100 g, whatever the plant carries.
+_FORCE = ["compensation.law=force", "compensation.load_g=100"]
+_MOTION = "compensation.law=motion"
 LAW_SETS: dict[str, list[str]] = {
-    "ours": [*_IDENTIFY, "estimator.id_fallback=nominal", _OFFSET_BOUND],
-    "ours-none": [*_IDENTIFY, "estimator.id_fallback=none", _OFFSET_BOUND],
-    "ours-step": [*_IDENTIFY, "estimator.id_fallback=nominal", *_NO_BOUNDS],
-    "paper": ["controller.type=paper", "controller.period_ms=20", _OFFSET_BOUND],
-    "nominal": ["estimator.identify=false", "estimator.smooth_hz=20", _OFFSET_BOUND],
-    "former": ["estimator.identify=false", "estimator.smooth_hz=0", *_NO_BOUNDS],
+    "ours": [*_IDENTIFY, "estimator.id_fallback=nominal", _OFFSET_BOUND, *_FORCE],
+    "ours-none": [*_IDENTIFY, "estimator.id_fallback=none", _OFFSET_BOUND, *_FORCE],
+    "ours-motion": [*_IDENTIFY, "estimator.id_fallback=nominal", _OFFSET_BOUND, _MOTION],
+    "ours-step": [*_IDENTIFY, "estimator.id_fallback=nominal", *_NO_BOUNDS, _MOTION],
+    "paper": ["controller.type=paper", "controller.period_ms=20", _OFFSET_BOUND, *_FORCE],
+    "nominal": ["estimator.identify=false", "estimator.smooth_hz=20", _OFFSET_BOUND, *_FORCE],
+    "former": ["estimator.identify=false", "estimator.smooth_hz=0", *_NO_BOUNDS, _MOTION],
     "defaults": [],
 }
 

@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 import kinematics
 from drivers.sim.params import PlantParams
-from drivers.sim.plant import build_chain, ideal_geometry, slider_map
+from drivers.sim.plant import Plant, build_chain, ideal_geometry, slider_map
 from kinematics import ManipulatorParams
 
 Array = NDArray[np.float64]
@@ -46,6 +46,7 @@ class ActuationCompensation:
 
     def __init__(self, nominal: ManipulatorParams, plant: PlantParams | None = None) -> None:
         plant = NOMINAL_ROD_MECHANICS if plant is None else plant
+        self.mechanics = plant
         geo = ideal_geometry(nominal, plant)
         chain, _ = build_chain(nominal, geo, plant)
         K = plant.n_sub_arcs
@@ -61,6 +62,39 @@ class ActuationCompensation:
         T_u, *_ = np.linalg.lstsq(lhs, rhs, rcond=None)
         M_b = kinematics.motor_matrix(nominal)[2:6, 2:6]
         self.slider_gain = T_u @ np.linalg.inv(M_b)
+        # The sliders' stiffness with the arm relaxing: at no load the equilibrium is
+        # w = H⁻¹ Gᵀ K P s, so the net rod force on the sliders is F = Pᵀ K G w − Pᵀ K P s
+        # = −S s with S = Pᵀ K P − (Gᵀ K P)ᵀ H⁻¹ Gᵀ K P (the Schur complement; N/mm).
+        k_axial = np.asarray(chain.spec.k_axial_N_mm, dtype=float)
+        PtKP = P.T @ (k_axial[:, None] * P)
+        self.slider_stiffness_N_mm = PtKP - lhs.T @ np.linalg.solve(chain.H_quad, lhs)
+
+    def gravity_slider_forces_N(
+        self, nominal: ManipulatorParams, tip_load_g: float, gravity_dir: tuple[float, ...]
+    ) -> Array:
+        """The net rod force on each bending slider (N) of the straight arm carrying its own
+        nominal weight and ``tip_load_g`` (g) along ``gravity_dir`` (base frame): what
+        gravity adds to :meth:`slider_forces_N` (its change with the pose is neglected). From
+        the nominal plant model's equilibrium (no play, no friction)."""
+        g = tuple(float(x) for x in gravity_dir)
+        mech = self.mechanics.model_copy(
+            update={
+                "tip_load_g": float(tip_load_g),
+                "gravity_dir": g,
+                "backlash_mm": 0.0,
+                "friction_band_mm": 0.0,
+                "rod_friction_coeff": 0.0,
+                "guide_friction_N": 0.0,
+                "guide_friction_coeff": 0.0,
+            }
+        )
+        plant = Plant(nominal, mech, ideal_geometry(nominal, mech), np.zeros(6))
+        return np.array(plant._slider_force(plant.transmission.output_list()))
+
+    def slider_forces_N(self, sliders_mm: ArrayLike) -> Array:
+        """The nominal model's net rod force on each bending slider (N, + pushes it toward
+        +) at slider positions ``sliders_mm`` (4,) from the homed zero, at no load."""
+        return -(self.slider_stiffness_N_mm @ np.asarray(sliders_mm, dtype=float))
 
     def apply(self, motors: ArrayLike) -> Array:
         """Compensated motor command (6,) (or (..., 6)) for a nominal one."""

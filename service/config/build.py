@@ -45,7 +45,7 @@ from service.config.scenario import (
 )
 from service.control import identification
 from service.control.calibration import CalibrationParams, calibrated_widths
-from service.control.compensation import BacklashCompensationParams
+from service.control.compensation import BacklashCompensationParams, ForceFlank
 from service.control.controllers import (
     Controller,
     PaperController,
@@ -365,8 +365,22 @@ def estimator_params(sc: Scenario) -> EstimatorParams:
 
 def compensation_params(sc: Scenario) -> BacklashCompensationParams:
     c = sc.compensation
+    force = None
+    if c.law == "force":
+        params = manipulator_params(sc)
+        comp = ActuationCompensation(params)
+        S = comp.slider_stiffness_N_mm
+        g = comp.gravity_slider_forces_N(params, c.load_g, tuple(sc.estimator.gravity_dir))
+        force = ForceFlank(
+            stiffness_N_mm=tuple((float(r[0]), float(r[1]), float(r[2]), float(r[3])) for r in S),
+            gravity_force_N=(float(g[0]), float(g[1]), float(g[2]), float(g[3])),
+            share=c.force_share,
+        )
     return BacklashCompensationParams(
-        width_mm=c.backlash_mm, rate_mm_s=c.rate_mm_s, accel_mm_s2=c.accel_mm_s2 or None
+        width_mm=c.backlash_mm,
+        rate_mm_s=c.rate_mm_s,
+        accel_mm_s2=c.accel_mm_s2 or None,
+        force=force,
     )
 
 

@@ -175,7 +175,12 @@ class CompensationSection(_Section):
     disables), ``rate_mm_s`` how fast its offset may slew (mm/s), ``accel_mm_s2`` how fast
     that slew may start and stop (mm/s²; 0: at once); ``identify``: measure
     each slider's hysteresis with the tracker before the run (service.control.calibration) and
-    compensate ``identify_fraction`` of it instead of ``backlash_mm``."""
+    compensate ``identify_fraction`` of it instead of ``backlash_mm``. ``law``: which flank
+    of the play the offset assumes, "motion" (the direction of motion) or "force" (where
+    the nominal model's rod force puts the carriage, for a tip load of ``load_g``, g, the
+    load the experimenter says is hung: the controller's assumption, not the plant's; with
+    ``force_share`` of the width following the force and the rest, the friction, the
+    motion; service.control.compensation)."""
 
     elongation: bool = True
     backlash_mm: float = Field(0.0, ge=0.0, le=5.0)
@@ -183,6 +188,9 @@ class CompensationSection(_Section):
     accel_mm_s2: float = Field(100.0, ge=0.0)
     identify: bool = False
     identify_fraction: float = Field(0.8, gt=0.0, le=1.0)
+    law: Literal["motion", "force"] = "motion"
+    load_g: float = Field(0.0, ge=0.0, le=2000.0)
+    force_share: float = Field(0.75, ge=0.0, le=1.0)
 
     @property
     def backlash_on(self) -> bool:

@@ -16,6 +16,20 @@ speed that can still stop at the target, v* = sign(e)·min(rate, ≈√(2 a |e|)
 (the discrete form: what n cycles of braking by a·dt cover): a trapezoidal (or triangular)
 move of the offset, its acceleration within a on every cycle, arrival included.
 
+Which flank the carriage rests on (the scenario's ``law``): "motion" takes the direction of
+motion, as above (a play the motor drags: right for a free transmission). "force" follows the net
+rod force on the slider, from the nominal model: F̂ = −S m + F_g (S the sliders' stiffness
+with the arm relaxing, N/mm; F_g what gravity adds for the assumed load, N;
+drivers.sim.ActuationCompensation). A transmission preloaded by the arm's elasticity is a
+dead zone: the carriage sits where the rods put it within the play, c − m =
+clip(F̂/S_jj, −w/2, w/2) (F̂ > 0 pushes it toward +), so it rests on the flank the rods
+pull it to through a motor reversal and crosses the play, over a force range of S_jj w,
+where the force changes sign. The measured hysteresis is the play plus the rods' channel
+friction, and friction does follow the motion: a share φ of the width follows the
+force, the rest the motion,
+
+    o → φ clip(−F̂/S_jj, −w/2, w/2) + (1 − φ) s w/2.
+
 The estimate is imperfect by design (a configuration value, typically 70-90 % of the true
 play): the residual error is part of the open-loop error budget, as on the real robot.
 """
@@ -36,17 +50,48 @@ BENDING_MOTORS = (2, 3, 4, 5)
 
 
 @dataclass(frozen=True)
+class ForceFlank:
+    """The law "force" (the module docstring): ``stiffness_N_mm`` S (4×4, N/mm, the sliders'
+    stiffness with the arm relaxing), ``gravity_force_N`` F_g (4, N, the nominal weight on
+    each slider), ``share`` φ (0-1) of the width that follows the force."""
+
+    stiffness_N_mm: tuple[tuple[float, float, float, float], ...]
+    gravity_force_N: tuple[float, float, float, float]
+    share: float
+
+    def __post_init__(self) -> None:
+        S = np.asarray(self.stiffness_N_mm, dtype=float)
+        if S.shape != (4, 4) or not np.all(np.isfinite(S)) or np.any(np.diag(S) <= 0.0):
+            raise ValueError(
+                "backlash.force.stiffness_N_mm must be a finite 4×4 matrix (N/mm) with a "
+                f"positive diagonal, got {self.stiffness_N_mm!r}"
+            )
+        if len(self.gravity_force_N) != 4 or not all(
+            math.isfinite(f) for f in self.gravity_force_N
+        ):
+            raise ValueError(
+                "backlash.force.gravity_force_N must be 4 finite forces (N), got "
+                f"{self.gravity_force_N!r}"
+            )
+        if not (math.isfinite(self.share) and 0.0 <= self.share <= 1.0):
+            raise ValueError(f"backlash.force.share must be in [0, 1], got {self.share!r}")
+
+
+@dataclass(frozen=True)
 class BacklashCompensationParams:
     """``width_mm`` estimated play per bending slider (mm, 0 disables), or ``widths_mm``
     one per slider (e.g. from service.control.calibration);
     ``deadband_mm_s`` slider speed below which the direction is kept (mm/s);
     ``rate_mm_s`` the fastest the offset may change (mm/s); ``accel_mm_s2`` the largest
-    acceleration of the offset (mm/s²; None: its speed may jump). ``width_mm``, ``rate_mm_s``
-    and ``accel_mm_s2`` come from the scenario ([compensation]; no default here)."""
+    acceleration of the offset (mm/s²; None: its speed may jump); ``force`` the law "force"
+    (:class:`ForceFlank`; None: the law "motion"). ``width_mm``, ``rate_mm_s``,
+    ``accel_mm_s2`` and ``force`` come from the scenario ([compensation]; no default
+    here)."""
 
     width_mm: float
     rate_mm_s: float
     accel_mm_s2: float | None
+    force: ForceFlank | None
     deadband_mm_s: float = 0.02
     widths_mm: tuple[float, float, float, float] | None = None
 
@@ -106,6 +151,18 @@ class BacklashCompensator:
     def offset_mm(self) -> Array:
         return np.array(self._offset)
 
+    def _forces(self, motors: Array) -> list[float] | None:
+        """The nominal net rod force on each bending slider (N), or None (law "motion")."""
+        f = self.params.force
+        if f is None:
+            return None
+        m = [float(x) for x in motors[2:6]]
+        g = f.gravity_force_N
+        return [
+            g[k] - (row[0] * m[0] + row[1] * m[1] + row[2] * m[2] + row[3] * m[3])
+            for k, row in enumerate(f.stiffness_N_mm)
+        ]
+
     def apply(self, motors: Array, motor_rates: Array, dt_s: float) -> Array:
         """Motor setpoints with the slewing half-play offset added on the bending sliders."""
         widths = self.params.per_slider_mm
@@ -120,12 +177,19 @@ class BacklashCompensator:
         rates = motor_rates.tolist()
         direction = self._direction
         offset = self._offset
+        forces = self._forces(motors)
+        flank = self.params.force
         for k, i in enumerate(BENDING_MOTORS):
             if rates[i] > band:
                 direction[i] = 1.0
             elif rates[i] < -band:
                 direction[i] = -1.0
-            target = 0.5 * widths[k] * direction[i]
+            half = 0.5 * widths[k]
+            if forces is None or flank is None:
+                target = half * direction[i]
+            else:
+                sit = min(max(-forces[k] / flank.stiffness_N_mm[k][k], -half), half)
+                target = flank.share * sit + (1.0 - flank.share) * half * direction[i]
             if accel is None:
                 offset[i] += min(max(target - offset[i], -step), step)
                 continue

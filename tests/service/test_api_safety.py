@@ -27,7 +27,6 @@ from websockets.sync.client import connect
 from service.api.client import ApiError, Client, MotionError
 from service.api.server import check_port_file
 
-
 STALE_S = 0.5
 
 

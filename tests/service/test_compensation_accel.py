@@ -16,7 +16,7 @@ WIDTH = 0.24
 
 def _offsets(accel: float | None, n: int = 600) -> np.ndarray:
     comp = BacklashCompensator(
-        BacklashCompensationParams(width_mm=WIDTH, rate_mm_s=2.0, accel_mm_s2=accel)
+        BacklashCompensationParams(width_mm=WIDTH, rate_mm_s=2.0, accel_mm_s2=accel, force=None)
     )
     motors = np.zeros(6)
     out = []
@@ -47,7 +47,9 @@ def test_without_the_bound_a_reversal_makes_the_offset_speed_jump() -> None:
 
 def test_the_bound_is_validated() -> None:
     with pytest.raises(ValueError, match="accel_mm_s2"):
-        BacklashCompensationParams(width_mm=0.2, rate_mm_s=2.0, accel_mm_s2=float("nan"))
+        BacklashCompensationParams(
+            width_mm=0.2, rate_mm_s=2.0, accel_mm_s2=float("nan"), force=None
+        )
     from service.config import load
     from service.config.scenario import ScenarioError
 

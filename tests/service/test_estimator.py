@@ -78,7 +78,7 @@ def test_estimator_params_validate() -> None:
 
 def test_backlash_offset_slews_within_its_rate() -> None:
     comp = BacklashCompensator(
-        BacklashCompensationParams(width_mm=0.2, rate_mm_s=1.0, accel_mm_s2=None)
+        BacklashCompensationParams(width_mm=0.2, rate_mm_s=1.0, accel_mm_s2=None, force=None)
     )
     dt = 0.002
     rates = np.array([0, 0, 1.0, -1.0, 0, 0])
