@@ -3,6 +3,8 @@ nominal rod force on the slider, not the direction of motion."""
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -124,3 +126,31 @@ def test_the_nominal_forces_have_the_plants_sign_at_no_load() -> None:
         assert np.all(np.sign(est[big]) == np.sign(true[big])), (est, true)
         # The nominal rod mechanics are not the plant's (modulus, sub-arcs): within 30 %.
         assert np.allclose(est[big], true[big], rtol=0.3), (est, true)
+
+
+def test_a_run_with_the_force_law_keeps_every_limit_and_beats_the_motion_law_under_load() -> None:
+    from service import runner
+    from service.config import load
+
+    # Out along x and part of the way back: the bending sliders reverse while the rods and
+    # the 200 g keep their transmissions preloaded (the plant's dead zone does not open).
+    line = [[0.0, 0.0, 200.0], [35.0, 0.0, 200.0], [10.0, 0.0, 200.0], [10.0, 25.0, 200.0]]
+
+    def run(law: str) -> dict[str, Any]:
+        data = {
+            "controller": {"loop": "closed"},
+            "plant": {"tip_load_g": 200.0},
+            "compensation": {"identify": True, "law": law, "load_g": 200.0},
+            "trajectory": {"kind": "waypoints", "waypoints_mm": line, "v_max_mm_s": 10.0},
+        }
+        summary = runner.run_scenario(load.scenario_from_dict(data, law)).summary
+        assert summary["state"] == "ENABLED"
+        return summary
+
+    force, motion = run("force"), run("motion")
+    assert sum(force["violations"].values()) == 0, force["violations"]
+    assert force["smoothness"]["cmd_motor_accel_over_cycles"] == 0
+    f, m = force["error_mm"]["true"]["mean"], motion["error_mm"]["true"]["mean"]
+    # Measured 0.72 against 1.97 mm: the motion law steps the preloaded transmissions at
+    # every reversal and the loop hunts.
+    assert f < 0.6 * m, (f, m)
