@@ -62,13 +62,15 @@ def case_scenario(
     ctrl["loop"] = loop
     ctrl.setdefault("period_ms", 20.0 if controller == "paper" else 2.0)
     data.setdefault("plant", {})["tip_load_g"] = float(load_g)
+    # As scenarios/paper_*.toml: in closed loop the offset follows where the rod force puts
+    # each carriage, for the load the experimenter hung; the open loop keeps the paper's own
+    # calibration, the direction of motion, which docs/plant.md's figures are fitted to.
+    comp = data.setdefault("compensation", {})
     if loop == "closed":
-        # As scenarios/paper_closed_*.toml: the offset follows where the rod force puts each
-        # carriage, for the load the experimenter hung (the open loop keeps the paper's own
-        # calibration, the direction of motion, which docs/plant.md's figures are fitted to).
-        comp = data.setdefault("compensation", {})
         comp.setdefault("law", "force")
         comp.setdefault("load_g", float(load_g))
+    else:
+        comp.setdefault("law", "motion")
     tel = data.get("telemetry")
     if isinstance(tel, dict):
         # One recording per case: a suffix on the file name, a port per case when served.

@@ -366,7 +366,9 @@ def estimator_params(sc: Scenario) -> EstimatorParams:
 def compensation_params(sc: Scenario) -> BacklashCompensationParams:
     c = sc.compensation
     force = None
-    if c.law == "force":
+    # Without a backlash offset the law has nothing to place (and the nominal model is not
+    # built for nothing).
+    if c.law == "force" and c.backlash_on:
         params = manipulator_params(sc)
         comp = ActuationCompensation(params)
         S = comp.slider_stiffness_N_mm

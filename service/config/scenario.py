@@ -188,7 +188,7 @@ class CompensationSection(_Section):
     accel_mm_s2: float = Field(100.0, ge=0.0)
     identify: bool = False
     identify_fraction: float = Field(0.8, gt=0.0, le=1.0)
-    law: Literal["motion", "force"] = "motion"
+    law: Literal["motion", "force"] = "force"
     load_g: float = Field(0.0, ge=0.0, le=2000.0)
     force_share: float = Field(0.75, ge=0.0, le=1.0)
 

@@ -93,15 +93,21 @@ def test_the_force_law_is_validated_and_names_its_field() -> None:
 
 
 def test_the_scenario_builds_the_nominal_stiffness() -> None:
-    sc = Scenario.model_validate({"compensation": {"law": "force"}})
+    sc = Scenario.model_validate({"compensation": {"law": "force", "backlash_mm": 0.2}})
     force = compensation_params(sc).force
     assert force is not None and force.share == sc.compensation.force_share
     S = np.array(force.stiffness_N_mm)
     assert S.shape == (4, 4) and np.allclose(S, S.T, atol=1e-9)
     assert np.all(np.linalg.eigvalsh(S) > 0.0)  # a relaxed arm still resists every slider
-    assert compensation_params(Scenario()).force is None  # the schema's default: "motion"
+    assert Scenario().compensation.law == "force"
+    # No offset, nothing to place: the model is not built.
+    assert compensation_params(Scenario()).force is None
+    motion = Scenario.model_validate({"compensation": {"law": "motion", "backlash_mm": 0.2}})
+    assert compensation_params(motion).force is None
     # The announced load adds its weight on the sliders it hangs from (gravity along -y).
-    loaded = Scenario.model_validate({"compensation": {"law": "force", "load_g": 100.0}})
+    loaded = Scenario.model_validate(
+        {"compensation": {"law": "force", "load_g": 100.0, "backlash_mm": 0.2}}
+    )
     heavy = compensation_params(loaded).force
     assert heavy is not None
     g0, g100 = np.array(force.gravity_force_N), np.array(heavy.gravity_force_N)
