@@ -1,0 +1,25 @@
+"""bench/load_step.py's recovery time: the first time from which the error stays low."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_recovery_is_the_start_of_the_first_quiet_second() -> None:
+    spec = importlib.util.spec_from_file_location("load_step", ROOT / "bench" / "load_step.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    t = np.arange(0.0, 6.0, 0.01)
+    # Falls below 0.5 mm at 1 s, rings back above it at 1.5 s, quiet from 2 s on.
+    err = np.where(t < 1.0, 10.0, 0.1)
+    err[(t >= 1.5) & (t < 2.0)] = 0.8
+    rec = mod.recovery_s(t, err, 0.0, 0.5, 1.0)
+    assert abs(rec - 1.99) < 1e-9  # the last cycle above it, at 1.99 s
+    # Never quiet for a second before the run ends: None.
+    assert mod.recovery_s(t, np.where(t < 5.5, 10.0, 0.1), 0.0, 0.5, 1.0) is None
