@@ -151,17 +151,25 @@ class BacklashCompensator:
     def offset_mm(self) -> Array:
         return np.array(self._offset)
 
-    def _forces(self, motors: Array) -> list[float] | None:
-        """The nominal net rod force on each bending slider (N), or None (law "motion")."""
+    def __post_init__(self) -> None:
+        # The force law's flank position −F̂_j/S_jj = Σ_k (S_jk/S_jj) m_k − g_j/S_jj, as an
+        # affine map on plain floats (a 4×4 numpy product would cost more than it).
         f = self.params.force
-        if f is None:
+        self._flank_rows: list[tuple[float, float, float, float, float]] = []
+        if f is not None:
+            for j, row in enumerate(f.stiffness_N_mm):
+                d = float(row[j])
+                a0, a1, a2, a3 = (float(x) / d for x in row)
+                self._flank_rows.append((a0, a1, a2, a3, float(f.gravity_force_N[j]) / d))
+
+    def flank_mm(self, motors: Array) -> list[float] | None:
+        """Where the nominal rod force puts each bending slider's carriage relative to its
+        motor before the play's clip, −F̂/S_jj (mm, 4), or None (law "motion")."""
+        if not self._flank_rows:
             return None
-        m = [float(x) for x in motors[2:6]]
-        g = f.gravity_force_N
-        return [
-            g[k] - (row[0] * m[0] + row[1] * m[1] + row[2] * m[2] + row[3] * m[3])
-            for k, row in enumerate(f.stiffness_N_mm)
-        ]
+        m = motors.tolist()
+        m2, m3, m4, m5 = m[2], m[3], m[4], m[5]
+        return [a0 * m2 + a1 * m3 + a2 * m4 + a3 * m5 - b for a0, a1, a2, a3, b in self._flank_rows]
 
     def apply(self, motors: Array, motor_rates: Array, dt_s: float) -> Array:
         """Motor setpoints with the slewing half-play offset added on the bending sliders."""
@@ -177,19 +185,19 @@ class BacklashCompensator:
         rates = motor_rates.tolist()
         direction = self._direction
         offset = self._offset
-        forces = self._forces(motors)
-        flank = self.params.force
+        flank = self.flank_mm(motors)
+        share = self.params.force.share if self.params.force is not None else 0.0
         for k, i in enumerate(BENDING_MOTORS):
             if rates[i] > band:
                 direction[i] = 1.0
             elif rates[i] < -band:
                 direction[i] = -1.0
             half = 0.5 * widths[k]
-            if forces is None or flank is None:
+            if flank is None:
                 target = half * direction[i]
             else:
-                sit = min(max(-forces[k] / flank.stiffness_N_mm[k][k], -half), half)
-                target = flank.share * sit + (1.0 - flank.share) * half * direction[i]
+                sit = min(max(flank[k], -half), half)
+                target = share * sit + (1.0 - share) * half * direction[i]
             if accel is None:
                 offset[i] += min(max(target - offset[i], -step), step)
                 continue
