@@ -68,9 +68,11 @@ def one_run(
         "state": s["state"],
         "faults": [f["reason"] for f in s["faults"]],
         "error_mean_mm": s["error_mm"]["measured"]["mean"],
+        "error_max_mm": s["error_mm"]["measured"]["max"],
+        "error_rms_mm": s["error_mm"]["measured"]["rms"],
         "timing": s.get("timing", {}),
         "realtime": s.get("loop_process", {}).get("realtime"),
-        "wall_s": s.get("wall_time_s"),
+        "wall_s": s.get("wall_s"),
         "calibration": (s.get("calibration") or {}).get("commands"),
         "host_gc": s.get("loop_process", {}).get("gc"),
         "board_commands": s.get("hardware", {}).get("board_commands"),
@@ -97,7 +99,10 @@ def main() -> int:
             print(
                 f"run {k + 1}: {'completed' if r['ok'] else 'FAULT'} "
                 f"{r.get('faults', r.get('error'))} "
-                f"measured error mean {r.get('error_mean_mm', float('nan')):.3f} mm, late "
+                f"measured error mean/max/rms {r.get('error_mean_mm', float('nan')):.3f}/"
+                f"{r.get('error_max_mm', float('nan')):.3f}/"
+                f"{r.get('error_rms_mm', float('nan')):.3f}"
+                f" mm, wall {r.get('wall_s')} s, late "
                 f"{t.get('late_cycles')} skipped {t.get('skipped_cycles')} of {t.get('cycles')}, "
                 f"lateness p99/p99.9/max {lat.get('p99')}/{lat.get('p99.9')}/{lat.get('max')} µs, "
                 f"worst gaps {[g['gap_ms'] for g in t.get('worst_recent_gaps', [])][:3]} ms",
