@@ -364,6 +364,9 @@ def estimator_params(sc: Scenario) -> EstimatorParams:
 
 
 def compensation_params(sc: Scenario) -> BacklashCompensationParams:
+    """[compensation] as the loop's parameters. The force law's model is built only when
+    the scenario has a backlash offset (``identify`` or ``backlash_mm``): parameters of a
+    scenario without one, given a width later by hand, run the motion law."""
     c = sc.compensation
     force = None
     # Without a backlash offset the law has nothing to place (and the nominal model is not
