@@ -534,6 +534,11 @@ def _run_on(
         summary["estimator_plant_hz"] = round(auto_hz, 3)
     if loop.estimator.ident is not None:
         summary["identification"] = loop.estimator.ident.report()
+        if loop.estimator.params.hunt_rate_mm_s > 0.0:
+            since = loop.estimator.hunting_since_s
+            summary["identification"]["hunting_since_s"] = (
+                None if since is None else round(since, 3)
+            )
     if plant.hardware is not None and sc.hardware is not None:
         link, tracker = plant.link, plant.tracker
         link_stats = getattr(link, "stats", None)

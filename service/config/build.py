@@ -358,6 +358,10 @@ def estimator_params(sc: Scenario) -> EstimatorParams:
             smooth_hz=e.smooth_hz,
             fallback=e.id_fallback,
             blend_s=e.id_blend_s,
+            # The guard watches the smoothed correction and switches the identified law's
+            # fallback: without either there is nothing to watch or to switch.
+            hunt_rate_mm_s=e.hunt_rate_mm_s if ident is not None and e.smooth_hz > 0.0 else 0.0,
+            hunt_window_s=e.hunt_window_s,
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None

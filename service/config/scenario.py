@@ -135,7 +135,14 @@ class EstimatorSection(_Section):
     excitation threshold ``id_excite_fraction`` (× noise), and trust (``id_min_excited``
     frames, ``id_trust_rel_omega``, ``id_trust_zeta``, ``id_trust_residual`` × noise
     over ``id_residual_tau_s`` s). ``smooth_hz`` (Hz): the correction reaches the estimate
-    through a critically damped second-order filter of this bandwidth (0: at once)."""
+    through a critically damped second-order filter of this bandwidth (0: at once).
+    ``hunt_rate_mm_s`` (mm/s; 0 = off): the hunting guard. When the smoothed correction's
+    rate, RMS over ``hunt_window_s`` (s), exceeds it, the loop is taken to hunt around a
+    lead it should not have, and from then on runs the "none" fallback (no lead, the
+    correction at ``fallback_cutoff_hz`` against the lagged model); it looks from one window
+    after the first sync and after every re-sync (a load). It acts only with ``identify``
+    and ``smooth_hz`` > 0 on the QP law in closed loop (otherwise there is nothing to watch
+    or switch, and it is off)."""
 
     cutoff_hz: float = Field(15.0, gt=0.0, le=1000.0)
     gate_mm: float = Field(3.0, gt=0.0)
@@ -150,6 +157,8 @@ class EstimatorSection(_Section):
     id_fallback: Literal["nominal", "none"] = "nominal"
     id_blend_s: float = Field(0.5, ge=0.0, le=600.0)
     smooth_hz: float = Field(20.0, ge=0.0, le=1000.0)
+    hunt_rate_mm_s: float = Field(0.0, ge=0.0, le=10_000.0)
+    hunt_window_s: float = Field(2.0, gt=0.0, le=600.0)
     id_noise_mm: float = Field(0.1, gt=0.0, le=10.0)
     id_q_omega_rel: float = Field(0.005, ge=0.0, le=1.0)
     id_q_zeta: float = Field(0.002, ge=0.0, le=1.0)

@@ -67,7 +67,13 @@ class EstimatorParams:
     a first-order filter of this time constant, so neither a switch of trust nor a swing of
     the estimate is a step of the lead; ``smooth_hz`` the bandwidth of the
     critically damped second-order filter through which the correction reaches the
-    estimate (0: none), so a tracker frame's step is not passed on as a step of the command.
+    estimate (0: none), so a tracker frame's step is not passed on as a step of the command;
+    ``hunt_rate_mm_s`` (mm/s, 0 = off) and ``hunt_window_s`` (s) the hunting guard: when the
+    smoothed correction's rate, RMS over the window (an exponential mean of its square), is
+    above the rate, the estimator latches the "none" fallback (no lead, ``fallback_cutoff_hz``,
+    the lagged model), whatever ``fallback`` and trust say; it looks from one window after
+    the first sync and after every re-sync (the smoothing's own transient is not hunting),
+    and only with identification and smoothing (without them it is off).
 
     The fields the scenario sets have no default here: the schema ([estimator]) is the one
     place they live. ``history_s`` is the estimator's own constant."""
@@ -83,6 +89,8 @@ class EstimatorParams:
     smooth_hz: float
     fallback: str
     blend_s: float
+    hunt_rate_mm_s: float
+    hunt_window_s: float
     history_s: float = 0.25
 
     def __post_init__(self) -> None:
@@ -90,13 +98,17 @@ class EstimatorParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0.0):
                 raise ValueError(f"estimator.{name} must be a finite number > 0, got {v!r}")
-        for name in ("plant_hz", "actuator_tau_s", "smooth_hz", "blend_s"):
+        for name in ("plant_hz", "actuator_tau_s", "smooth_hz", "blend_s", "hunt_rate_mm_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"estimator.{name} must be a finite number >= 0, got {v!r}")
         if self.identification is not None and self.plant_hz <= 0.0:
             raise ValueError(
                 f"estimator.identify needs a starting estimator.plant_hz > 0, got {self.plant_hz!r}"
+            )
+        if not (math.isfinite(self.hunt_window_s) and self.hunt_window_s > 0.0):
+            raise ValueError(
+                f"estimator.hunt_window_s must be a finite number > 0, got {self.hunt_window_s!r}"
             )
         if self.fallback not in ("nominal", "none"):
             raise ValueError(
@@ -140,6 +152,14 @@ class TipEstimator:
     _t_smooth: float | None = None
     #: (acquisition time, expected tip, measured tip) of the newest frame compared.
     last_pair: tuple[float, Array, Array] | None = None
+    # The hunting guard: the mean square of the correction's rate ((mm/s)²), and since when
+    # (loop time, s) the "none" fallback is latched (None: not hunting).
+    _hunt_ms: float = 0.0
+    _t_hunt: float | None = None
+    # After a sync or re-sync the smoothing carries c to its new value, a rate that is not
+    # hunting: the guard looks only from one window later.
+    _hunt_after_s: float = math.inf
+    hunting_since_s: float | None = None
 
     def __post_init__(self) -> None:
         idp = self.params.identification
@@ -161,6 +181,8 @@ class TipEstimator:
         else the nominal (without identification) or none, ω = 0 (the fallback)."""
         if self.ident is None:
             return 2.0 * math.pi * self.params.plant_hz, self.params.plant_damping
+        if self.hunting_since_s is not None:
+            return 0.0, 0.0
         if self.params.fallback == "nominal":
             return self._w_used, self._z_used
         if self.ident.trusted:
@@ -170,7 +192,9 @@ class TipEstimator:
     def _ref_slice(self, trusted: bool) -> slice:
         """Where in a history row the reference of the model in use is: the response of
         the blended model ("nominal" fallback), else the identified response (trusted) or
-        the lagged model (the "none" fallback)."""
+        the lagged model (the "none" fallback, or hunting)."""
+        if self.hunting_since_s is not None:
+            return slice(0, 3)
         if self.params.fallback == "nominal":
             return slice(18, 21)
         return slice(3, 6) if trusted else slice(0, 3)
@@ -246,6 +270,33 @@ class TipEstimator:
             self._history.popleft()
         if self.params.smooth_hz > 0.0:
             self._smooth(t_s)
+            if (
+                self.params.hunt_rate_mm_s > 0.0
+                and self.ident is not None
+                and self.hunting_since_s is None
+            ):
+                self._watch_hunting(t_s)
+
+    def _watch_hunting(self, t_s: float) -> None:
+        """Fold the correction's rate into its windowed mean square; latch the "none"
+        fallback when its root is above ``hunt_rate_mm_s``. The reference changes to the
+        lagged model, and c takes the difference at once (no transient)."""
+        if self._t_hunt is None or not self._synced or t_s < self._hunt_after_s:
+            self._t_hunt = t_s
+            self._hunt_ms = 0.0
+            return
+        dt = max(t_s - self._t_hunt, 0.0)
+        self._t_hunt = t_s
+        r = self._c_rate
+        k = 1.0 - math.exp(-dt / self.params.hunt_window_s)
+        self._hunt_ms += k * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2] - self._hunt_ms)
+        if self._hunt_ms <= self.params.hunt_rate_mm_s**2 or self.ident is None:
+            return
+        row = self._row_at(t_s - self.ident.delay_s)
+        old = None if row is None else row[self._ref_slice(self.ident.trusted)]
+        self.hunting_since_s = t_s
+        if row is not None and old is not None:
+            self.correction_mm = self.correction_mm + (old - row[self._ref_slice(False)])
 
     def _smooth(self, t_s: float) -> None:
         """Carry the applied correction toward c through a critically damped second-order
@@ -330,6 +381,7 @@ class TipEstimator:
         if not self._synced:
             self.correction_mm = measured
             self._synced = True
+            self._hunt_after_s = sample.timestamp_s + self.params.hunt_window_s
             self._identify(sample.timestamp_s, p)
             self._accept(sample.timestamp_s)
             return "used"
@@ -342,6 +394,7 @@ class TipEstimator:
             del self._rejected[:-n]
             if len(self._rejected) >= n and self._rejected_agree():
                 self.correction_mm = measured
+                self._hunt_after_s = sample.timestamp_s + self.params.hunt_window_s
                 if self.ident is not None:
                     self.ident.reopen()
                 self._identify(sample.timestamp_s, p)
@@ -350,7 +403,9 @@ class TipEstimator:
             return "outlier"
         dt = sample.timestamp_s - self.last_sample_t_s
         cutoff = self.params.cutoff_hz
-        if self.ident is not None and not self.ident.trusted and self.params.fallback == "none":
+        if self.hunting_since_s is not None or (
+            self.ident is not None and not self.ident.trusted and self.params.fallback == "none"
+        ):
             cutoff = self.params.fallback_cutoff_hz
         alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff * max(dt, 0.0))
         self.correction_mm = self.correction_mm + alpha * innovation

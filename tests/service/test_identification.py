@@ -230,3 +230,48 @@ def test_an_estimate_pressed_against_its_bound_is_not_trusted() -> None:
     assert not ident._trust()
     ident.theta[0] = w
     assert ident._trust()
+
+
+def _hunt(est: TipEstimator, amp_mm: float, t_end: float) -> None:
+    """The model at rest; the frames oscillate around it at 3 Hz by ``amp_mm`` (what a loop
+    hunting across its lead shows), with 0.05 mm of noise."""
+    rng = np.random.default_rng(5)
+    u = np.array([0.0, 0.0, 200.0])
+    frame = 0
+    for i in range(int(t_end / 0.002)):
+        t = i * 0.002
+        est.record_model(t, u)
+        if t * 60.0 >= frame:
+            y = u + np.array([amp_mm * math.sin(2 * math.pi * 3.0 * t), 0.0, 0.0])
+            est.add_sample(TrackerSample(frame, t, y + rng.normal(0.0, 0.05, 3), True))
+            frame += 1
+
+
+def test_the_hunting_guard_latches_the_no_lead_fallback() -> None:
+    guarded = dataclasses.replace(PARAMS, hunt_rate_mm_s=20.0, hunt_window_s=1.0)
+    est = TipEstimator(guarded)
+    _hunt(est, 2.0, 5.0)  # the correction follows a 3 Hz, 2 mm swing: ~26 mm/s RMS
+    assert est.hunting_since_s is not None
+    # Not before one window after the first sync (the smoothing's own transient).
+    assert est.hunting_since_s >= 1.0
+    assert est.model_response() == (0.0, 0.0)  # no lead
+    assert est._ref_slice(est.trusted) == slice(0, 3)  # the lagged model
+    quiet = TipEstimator(guarded)
+    _hunt(quiet, 0.2, 5.0)  # a tenth of it: ~2.6 mm/s RMS, no hunting
+    assert quiet.hunting_since_s is None
+    assert quiet.model_response() == NOMINAL
+    off = TipEstimator(dataclasses.replace(PARAMS, hunt_rate_mm_s=0.0))
+    _hunt(off, 2.0, 5.0)
+    assert off.hunting_since_s is None
+    # Without identification there is no fallback to switch: off whatever the rate says.
+    plain = TipEstimator(dataclasses.replace(guarded, identification=None))
+    _hunt(plain, 2.0, 5.0)
+    assert plain.hunting_since_s is None
+
+
+def test_the_hunting_guard_is_validated_and_names_its_field() -> None:
+    with pytest.raises(ValueError, match="hunt_rate_mm_s"):
+        dataclasses.replace(PARAMS, hunt_rate_mm_s=-1.0)
+    with pytest.raises(ValueError, match="hunt_window_s"):
+        dataclasses.replace(PARAMS, hunt_window_s=float("nan"))
+    assert PARAMS.hunt_rate_mm_s == 0.0  # the schema's default: off
