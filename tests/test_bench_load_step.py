@@ -1,4 +1,4 @@
-"""bench/load_step.py's recovery time: the first time from which the error stays low."""
+"""bench/load_step.py's recovery time and bench/hunt_rate.py's windowed RMS."""
 
 from __future__ import annotations
 
@@ -23,3 +23,15 @@ def test_the_recovery_is_the_start_of_the_first_quiet_second() -> None:
     assert abs(rec - 1.99) < 1e-9  # the last cycle above it, at 1.99 s
     # Never quiet for a second before the run ends: None.
     assert mod.recovery_s(t, np.where(t < 5.5, 10.0, 0.1), 0.0, 0.5, 1.0) is None
+
+
+def test_the_hunting_rate_is_the_windowed_rms_of_the_rate() -> None:
+    spec = importlib.util.spec_from_file_location("hunt_rate", ROOT / "bench" / "hunt_rate.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    t = np.arange(0.0, 20.0, 0.002)
+    rate = 10.0 * np.sqrt(2.0) * np.sin(2 * np.pi * 3.0 * t)  # RMS 10 mm/s
+    rms = mod.windowed_rms(t, rate, 2.0)
+    assert abs(rms[-1] - 10.0) < 0.5  # after ten windows, the RMS (the sine's ripple left)
+    assert rms[0] == 0.0
