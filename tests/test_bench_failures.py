@@ -2,17 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[1]
+from bench_modules import load_bench
 
 
 def test_a_run_that_ends_paused_or_exits_badly_is_a_failed_run() -> None:
-    spec = importlib.util.spec_from_file_location("bench_api", ROOT / "bench" / "bench_api.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_bench("bench_api")
     ok = {"state": "ENABLED", "exit_code": 0}
     assert mod.failures({"idle": ok, "API load": ok}) == []
     bad = mod.failures({"idle": ok, "API load": {"state": "PAUSED", "exit_code": 1}})

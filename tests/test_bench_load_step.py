@@ -2,19 +2,12 @@
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
-
-ROOT = Path(__file__).resolve().parents[1]
+from bench_modules import load_bench
 
 
 def test_the_recovery_is_the_start_of_the_first_quiet_second() -> None:
-    spec = importlib.util.spec_from_file_location("load_step", ROOT / "bench" / "load_step.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_bench("load_step")
     t = np.arange(0.0, 6.0, 0.01)
     # Falls below 0.5 mm at 1 s, rings back above it at 1.5 s, quiet from 2 s on.
     err = np.where(t < 1.0, 10.0, 0.1)
@@ -26,10 +19,7 @@ def test_the_recovery_is_the_start_of_the_first_quiet_second() -> None:
 
 
 def test_the_hunting_rate_is_the_windowed_rms_of_the_rate() -> None:
-    spec = importlib.util.spec_from_file_location("hunt_rate", ROOT / "bench" / "hunt_rate.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_bench("hunt_rate")
     t = np.arange(0.0, 20.0, 0.002)
     rate = 10.0 * np.sqrt(2.0) * np.sin(2 * np.pi * 3.0 * t)  # RMS 10 mm/s
     rms = mod.windowed_rms(t, rate, 2.0)

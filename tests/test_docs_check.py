@@ -2,17 +2,11 @@
 reruns themselves are `make docs-check`, too slow for the suite)."""
 
 import copy
-import importlib.util
-import sys
-from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("docs_check", ROOT / "bench" / "docs_check.py")
-assert _spec is not None and _spec.loader is not None
-docs_check = importlib.util.module_from_spec(_spec)
-sys.modules["docs_check"] = docs_check  # its dataclasses look their module up
-_spec.loader.exec_module(docs_check)
+from bench_modules import ROOT, load_bench
+
+docs_check = load_bench("docs_check")
 
 
 def _runs_as_documented(rows: list[Any]) -> list[dict[str, Any]]:
