@@ -290,13 +290,12 @@ class TipEstimator:
         r = self._c_rate
         k = 1.0 - math.exp(-dt / self.params.hunt_window_s)
         self._hunt_ms += k * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2] - self._hunt_ms)
-        if self._hunt_ms <= self.params.hunt_rate_mm_s**2 or self.ident is None:
+        if self._hunt_ms <= self.params.hunt_rate_mm_s**2:
             return
-        row = self._row_at(t_s - self.ident.delay_s)
-        old = None if row is None else row[self._ref_slice(self.ident.trusted)]
+        assert self.ident is not None  # the caller watches only with identification
+        old = self._ref_slice(self.ident.trusted)
         self.hunting_since_s = t_s
-        if row is not None and old is not None:
-            self.correction_mm = self.correction_mm + (old - row[self._ref_slice(False)])
+        self._rebase_correction(t_s, old)
 
     def _smooth(self, t_s: float) -> None:
         """Carry the applied correction toward c through a critically damped second-order
@@ -431,14 +430,17 @@ class TipEstimator:
             row[15:18],
         )
         if self.ident.trusted != was:
-            # The comparison changes between the fallback's reference and the identified
-            # response: c takes the difference at once (p_meas − reference is what it
-            # filters), no transient.
-            row_now = self._row_at(t_s - self.ident.delay_s)
-            if row_now is not None:
-                new = row_now[self._ref_slice(self.ident.trusted)]
-                old = row_now[self._ref_slice(was)]
-                self.correction_mm = self.correction_mm + (old - new)
+            self._rebase_correction(t_s, self._ref_slice(was))
+
+    def _rebase_correction(self, t_s: float, old: slice) -> None:
+        """The comparison moved from the reference at ``old`` (a history row's slice) to the
+        one in use now: c takes the difference at once (p_meas − reference is what it
+        filters), so the estimate has no transient."""
+        assert self.ident is not None
+        row = self._row_at(t_s - self.ident.delay_s)
+        if row is not None:
+            new = row[self._ref_slice(self.ident.trusted)]
+            self.correction_mm = self.correction_mm + (row[old] - new)
 
     @property
     def rejected_in_row(self) -> int:
