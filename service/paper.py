@@ -63,11 +63,11 @@ def case_scenario(
     ctrl.setdefault("period_ms", 20.0 if controller == "paper" else 2.0)
     data.setdefault("plant", {})["tip_load_g"] = float(load_g)
     # As scenarios/paper_*.toml: in closed loop the offset follows where the rod force puts
-    # each carriage, for the load the experimenter hung; the open loop keeps the paper's own
-    # calibration, the direction of motion, which docs/plant.md's figures are fitted to.
+    # each carriage (the default law), for the load the experimenter hung; the open loop
+    # keeps the paper's own calibration, the direction of motion, which docs/plant.md's
+    # figures are fitted to.
     comp = data.setdefault("compensation", {})
     if loop == "closed":
-        comp.setdefault("law", "force")
         comp.setdefault("load_g", float(load_g))
     else:
         comp.setdefault("law", "motion")

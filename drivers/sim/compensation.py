@@ -46,6 +46,7 @@ class ActuationCompensation:
 
     def __init__(self, nominal: ManipulatorParams, plant: PlantParams | None = None) -> None:
         plant = NOMINAL_ROD_MECHANICS if plant is None else plant
+        self.nominal = nominal
         self.mechanics = plant
         geo = ideal_geometry(nominal, plant)
         chain, _ = build_chain(nominal, geo, plant)
@@ -69,9 +70,7 @@ class ActuationCompensation:
         PtKP = P.T @ (k_axial[:, None] * P)
         self.slider_stiffness_N_mm = PtKP - lhs.T @ np.linalg.solve(chain.H_quad, lhs)
 
-    def gravity_slider_forces_N(
-        self, nominal: ManipulatorParams, tip_load_g: float, gravity_dir: tuple[float, ...]
-    ) -> Array:
+    def gravity_slider_forces_N(self, tip_load_g: float, gravity_dir: tuple[float, ...]) -> Array:
         """The net rod force on each bending slider (N) of the straight arm carrying its own
         nominal weight and ``tip_load_g`` (g) along ``gravity_dir`` (base frame): what
         gravity adds to :meth:`slider_forces_N` (its change with the pose is neglected). From
@@ -88,7 +87,7 @@ class ActuationCompensation:
                 "guide_friction_coeff": 0.0,
             }
         )
-        plant = Plant(nominal, mech, ideal_geometry(nominal, mech), np.zeros(6))
+        plant = Plant(self.nominal, mech, ideal_geometry(self.nominal, mech), np.zeros(6))
         return np.array(plant._slider_force(plant.transmission.output_list()))
 
     def slider_forces_N(self, sliders_mm: ArrayLike) -> Array:

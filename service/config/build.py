@@ -376,10 +376,9 @@ def compensation_params(sc: Scenario) -> BacklashCompensationParams:
     # Without a backlash offset the law has nothing to place (and the nominal model is not
     # built for nothing).
     if c.law == "force" and c.backlash_on:
-        params = manipulator_params(sc)
-        comp = ActuationCompensation(params)
+        comp = ActuationCompensation(manipulator_params(sc))
         S = comp.slider_stiffness_N_mm
-        g = comp.gravity_slider_forces_N(params, c.load_g, tuple(sc.estimator.gravity_dir))
+        g = comp.gravity_slider_forces_N(c.load_g, tuple(sc.estimator.gravity_dir))
         force = ForceFlank(
             stiffness_N_mm=tuple((float(r[0]), float(r[1]), float(r[2]), float(r[3])) for r in S),
             gravity_force_N=(float(g[0]), float(g[1]), float(g[2]), float(g[3])),

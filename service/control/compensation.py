@@ -156,6 +156,7 @@ class BacklashCompensator:
         # affine map on plain floats (a 4×4 numpy product would cost more than it).
         f = self.params.force
         self._flank_rows: list[tuple[float, float, float, float, float]] = []
+        self._share = 0.0 if f is None else f.share
         if f is not None:
             for j, row in enumerate(f.stiffness_N_mm):
                 d = float(row[j])
@@ -186,7 +187,7 @@ class BacklashCompensator:
         direction = self._direction
         offset = self._offset
         flank = self.flank_mm(motors)
-        share = self.params.force.share if self.params.force is not None else 0.0
+        share = self._share
         for k, i in enumerate(BENDING_MOTORS):
             if rates[i] > band:
                 direction[i] = 1.0
