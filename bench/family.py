@@ -16,10 +16,15 @@ per-axis tolerance is set to it/√3) with NumPy's default_rng, and is the scena
 scenario (scenarios/paper_closed_100g.toml, its motion calibration included) with the
 defaults, only the plant changes (``--set plant.*``/``tracker.*``, as a user would).
 
-With ``--registration``, ``contiq calibrate registration`` is made on each plant unloaded
-first (the same seed and errors) and its result is the registration both laws assume.
-Off by default: measured, it made every plant worse (docs/results.md: the fit takes the
-model's own static error, millimetres at error scales 1-3, for registration).
+With ``--registration [fiducials|tip]``, ``contiq calibrate registration --method ...`` is
+made on each plant unloaded first (the same seed and errors) and its result is the
+registration every law assumes; each calibration's error is printed as ``error_at_cube_mm``
+(mean and max over the 27 points of a 3×3×3 grid on the paper's cube of how far the
+calibrated registration puts a point from where the true one does: what the calibration
+adds to the tip). ``fiducials`` (a tracked pointer at the phantom's divots) is the bare
+``--registration``; ``tip`` (the arm's tip against its model) made every plant worse
+(docs/results.md: the fit takes the model's own static error, millimetres at error scales
+1-3, for registration).
 ``--exact-registration`` gives the controllers their plant's true registration instead (no
 calibration could do better): what is left is the controller's own error.
 
@@ -148,14 +153,41 @@ def registration_sets(reg: dict[str, Any] | None) -> list[str]:
     ]
 
 
-def calibrate_one(plant: dict[str, Any]) -> dict[str, Any]:
-    """``contiq calibrate registration`` on the plant unloaded (the load hung afterwards:
-    a load's sag would be taken for registration)."""
-    from service.registration import run_registration
+def cube_grid_mm() -> np.ndarray:
+    """27 points: the paper's cube (80 mm, centre (0, 0, 205) mm) on a 3×3×3 grid."""
+    c = (-40.0, 0.0, 40.0)
+    return np.array([[x, y, 205.0 + z] for x in c for y in c for z in c], dtype=float)
 
+
+def registration_error_mm(plant: dict[str, Any], assumed: np.ndarray) -> tuple[float, float]:
+    """Mean and max over :func:`cube_grid_mm` of |T_assumed⁻¹ T_true p − p| (mm): where a
+    controller assuming ``assumed`` (4×4 marker ← base) puts a point the tracker sees."""
+    from service.config.build import simulated_robot
+
+    _, robot, _ = simulated_robot(load_scenario(SCENARIO, overrides(plant)))
+    T = robot.tracker_model.marker_from_base_true
+    p = cube_grid_mm()
+    q = p @ T[:3, :3].T + T[:3, 3]
+    back = (q - assumed[:3, 3]) @ assumed[:3, :3]
+    d = np.linalg.norm(back - p, axis=1)
+    return float(d.mean()), float(d.max())
+
+
+def calibrate_one(job: tuple[dict[str, Any], str]) -> dict[str, Any]:
+    """``contiq calibrate registration --method`` on the plant unloaded (the tip method:
+    the load hung afterwards, a load's sag would be taken for registration)."""
+    from service.registration import run_fiducial_registration, run_registration
+
+    plant, method = job
     sc = load_scenario(SCENARIO, [*overrides(plant), "plant.tip_load_g=0"])
-    rep = run_registration(sc).report()
-    return {"seed": plant["seed"], **rep}
+    fit = run_fiducial_registration(sc) if method == "fiducials" else run_registration(sc)
+    mean, mx = registration_error_mm(plant, fit.marker_from_base)
+    return {
+        "seed": plant["seed"],
+        "method": method,
+        **fit.report(),
+        "error_at_cube_mm": [round(mean, 3), round(mx, 3)],
+    }
 
 
 def exact_one(plant: dict[str, Any]) -> dict[str, Any]:
@@ -288,8 +320,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--strict", action="store_true", help="exit 1 when a target is missed")
     ap.add_argument(
         "--registration",
-        action="store_true",
-        help="`calibrate registration` on each plant first (default: the nominal registration)",
+        nargs="?",
+        const="fiducials",
+        choices=["fiducials", "tip"],
+        help="`calibrate registration --method` (fiducials when bare) on each plant first "
+        "(default: the nominal registration)",
     )
     ap.add_argument(
         "--exact-registration",
@@ -326,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
     ctx = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=args.jobs, mp_context=ctx) as pool:
         if args.registration:
-            for reg in pool.map(calibrate_one, plants):
+            for reg in pool.map(calibrate_one, [(p, args.registration) for p in plants]):
                 regs[reg["seed"]] = reg
                 print(json.dumps({"registration": reg}), flush=True)
         if args.exact_registration:

@@ -520,11 +520,17 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from service.config.load import load_scenario
     from service.config.scenario import read_toml
     from service.experiments import tomlwrite
-    from service.registration import run_registration
+    from service.registration import read_points, run_fiducial_registration, run_registration
 
     sc = load_scenario(args.scenario, args.set or [])
-    fit = run_registration(sc)
-    report = fit.report()
+    if args.points and args.method != "fiducials":
+        raise ValueError("--points is for --method fiducials")
+    if args.method == "fiducials":
+        points = read_points(args.points, len(sc.phantom.fiducials_mm)) if args.points else None
+        fit = run_fiducial_registration(sc, points)
+    else:
+        fit = run_registration(sc)
+    report = {"method": args.method, **fit.report()}
     if args.json:
         print(json.dumps(report))
     else:
@@ -534,7 +540,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         )
         print(
             f"residual {report['residual_rms_mm']} mm RMS, {report['residual_max_mm']} mm max "
-            f"over {report['stations']} stations (spread {report['spread_mm']} mm)"
+            f"over {report['stations']} {'divots' if args.method == 'fiducials' else 'stations'}"
+            f" (spread {report['spread_mm']} mm, method {args.method})"
         )
     if args.out:
         from pathlib import Path
@@ -653,6 +660,20 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("calibrate", help="calibrate the registration marker <- base")
     p.add_argument("what", choices=["registration"], help="registration: marker <- base")
     p.add_argument("scenario", help="scenario TOML (the simulator, or [hardware])")
+    p.add_argument(
+        "--method",
+        choices=["fiducials", "tip"],
+        default="fiducials",
+        help="fiducials (default): a tracked pointer at the [phantom]'s divots, independent "
+        "of the arm's model; tip: the arm's tracked tip against the model at the cube's "
+        "vertices (no phantom needed, but the model's own error is fitted as registration)",
+    )
+    p.add_argument(
+        "--points",
+        metavar="FILE",
+        help="fiducials: the divots as measured (x y z mm, marker frame, one per line, in "
+        "[phantom] order); required on hardware, simulated otherwise",
+    )
     p.add_argument("--out", help="write the scenario with the result here (may be the same file)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--set", action="append", metavar="PATH=VALUE", help="override a field")

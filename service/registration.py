@@ -2,12 +2,19 @@
 (the simulator in lock-step, or the devices of [hardware] on the wall clock), through the
 same builder as a run (service/control/registration.py has the method).
 
-The stations are visited by the scenario's own servo loop in **open loop** (the model's
+Two methods. ``fiducials`` (:func:`run_fiducial_registration`): a tracked pointer touches
+the divots of a registration phantom whose drawing gives them in the base frame; the fit
+is point to point and independent of the arm's model. ``tip``
+(:func:`run_registration`): the arm's tracked tip against the model's. The tip method's
+stations are visited by the scenario's own servo loop in **open loop** (the model's
 commands, the motion calibration's backlash and rod-stretch compensation included, the
 tracker only watching): moved to straight-line, jerk-limited, held until the tip has come
 to rest, then the tracker's samples (marker frame) are averaged against the model tip."""
 
 from __future__ import annotations
+
+import math
+from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -90,4 +97,69 @@ def run_registration(sc: Scenario, station: StationParams | None = None) -> Regi
         plant.close()
 
 
-__all__ = ["run_registration"]
+class PointsInputError(ValueError):
+    """A measured-points file or a method's input that cannot be used (the message names
+    the file and line, or what to give instead)."""
+
+
+def read_points(path: str | Path, n_expected: int) -> np.ndarray:
+    """Measured divot positions from a text file: one divot per line, ``x y z`` or
+    ``x, y, z`` (mm, the base-marker frame), in the phantom's order; ``#`` starts a
+    comment. Raises PointsInputError naming the line of a malformed entry."""
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PointsInputError(f"--points {path}: cannot read it ({exc})") from None
+    rows: list[list[float]] = []
+    for n, line in enumerate(text.splitlines(), start=1):
+        body = line.split("#", 1)[0].replace(",", " ").split()
+        if not body:
+            continue
+        if len(body) != 3:
+            raise PointsInputError(
+                f"--points {path} line {n}: needs 3 values (x y z mm), got {len(body)}"
+            )
+        try:
+            xyz = [float(v) for v in body]
+        except ValueError:
+            raise PointsInputError(
+                f"--points {path} line {n}: not a number in {line.strip()!r}"
+            ) from None
+        if not all(math.isfinite(v) for v in xyz):
+            raise PointsInputError(f"--points {path} line {n}: non-finite value {xyz!r}")
+        rows.append(xyz)
+    if len(rows) != n_expected:
+        raise PointsInputError(
+            f"--points {path}: {len(rows)} divots measured, the phantom ([phantom] "
+            f"fiducials_mm) has {n_expected}"
+        )
+    return np.array(rows, dtype=float)
+
+
+def run_fiducial_registration(sc: Scenario, points_mm: np.ndarray | None = None) -> RegistrationFit:
+    """Fit marker ← base to the phantom's divots ([phantom] ``fiducials_mm``, base frame)
+    against their measured positions (base-marker frame): ``points_mm`` (N×3, measured
+    with a tracked pointer, in the phantom's order), or, on the simulator, a simulated
+    pointer touching each for ``hold_s``. On hardware the points must be given (the
+    service does not track a pointer tool). The arm is not moved."""
+    drawing = np.asarray(sc.phantom.fiducials_mm, dtype=float)
+    if points_mm is None:
+        if sc.hardware is not None:
+            raise PointsInputError(
+                "registration by fiducials on hardware: touch the phantom's divots with a "
+                "tracked pointer (in the order of [phantom] fiducials_mm) and give the "
+                "positions with --points FILE (or use --method tip: the arm's tip against "
+                "its model)"
+            )
+        _, robot, _ = build.simulated_robot(sc)
+        points_mm = robot.touch_fiducials(drawing, sc.phantom.hold_s)
+    measured = np.asarray(points_mm, dtype=float)
+    if measured.shape != drawing.shape:
+        raise PointsInputError(
+            f"registration by fiducials: {measured.shape[0]} points measured for "
+            f"{drawing.shape[0]} divots"
+        )
+    return fit_registration(drawing, measured)
+
+
+__all__ = ["PointsInputError", "read_points", "run_fiducial_registration", "run_registration"]

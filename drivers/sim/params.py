@@ -137,6 +137,7 @@ class PlantParams(BaseModel):
     rod_angle_tol_rad: float = Field(0.005, ge=0.0, lt=0.2)
     base_offset_tol_mm: float = Field(2.0, ge=0.0)
     base_tilt_tol_rad: float = Field(0.003, ge=0.0, lt=0.2)
+    phantom_tol_mm: float = Field(0.05, ge=0.0, le=5.0)
 
     max_step_s: float = Field(0.002, gt=0.0, le=0.02)
     corrector_period_s: float = Field(0.1, gt=0.0)
@@ -189,6 +190,11 @@ class TrackerParams(BaseModel):
     RMS per axis (from its spheres' noise over the marker's size, docs/plant.md), which
     moves the reported tip by δθ × p_m (the lever arm from the marker to the tip).
 
+    Pointer: a tracked pointer's tip resting in a divot is reported like the tip (the
+    registration, the bias field, the noise and the marker's orientation noise, frame by
+    frame) plus one error per touch of ``pointer_error_mm`` 3-D RMS (the pointer's
+    tip calibration and its seating in the divot).
+
     Time: the tracker's clock runs off the host's by ``clock_offset_s`` plus
     ``clock_drift_ppm`` × t (a frame acquired at t is stamped t + offset + drift·t), with
     Gaussian ``timestamp_jitter_s`` RMS on each stamp; when a frame becomes visible is
@@ -212,6 +218,7 @@ class TrackerParams(BaseModel):
     outlier_rate: float = Field(0.0, ge=0.0, le=1.0)
     outlier_mm: float = Field(3.0, ge=0.0)
     marker_rotation_noise_rad: float = Field(0.0007, ge=0.0, le=0.05)
+    pointer_error_mm: float = Field(0.15, ge=0.0, le=10.0)
     clock_offset_s: float = Field(0.001, ge=-1.0, le=1.0)
     clock_drift_ppm: float = Field(20.0, ge=-1000.0, le=1000.0)
     timestamp_jitter_s: float = Field(0.0002, ge=0.0, le=0.01)

@@ -289,6 +289,24 @@ class SimulatedRobot:
                     tm.deliver(now)
             self.t_s = max(now, t_s)
 
+    # --- registration phantom --------------------------------------------------------
+
+    def touch_fiducials(self, drawing_mm: ArrayLike, hold_s: float) -> Array:
+        """A tracked pointer held ``hold_s`` s in each divot of a registration phantom
+        whose drawing puts the divots at ``drawing_mm`` (N×3, base frame, mm): the
+        averaged pointer positions in the base-marker frame (N×3, mm). The divots lie
+        within ``phantom_tol_mm`` per axis of the drawing (drawn once per seed and
+        drawing, from a stream of their own). The arm does not move."""
+        pts = np.asarray(drawing_mm, dtype=float)
+        if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+            raise ValueError(f"drawing_mm must be N×3 finite values, got shape {pts.shape}")
+        s_phantom = np.random.SeedSequence(self.seed).spawn(3)[2]
+        rng = np.random.default_rng(s_phantom)
+        tol = self.plant_params.phantom_tol_mm
+        true = pts + tol * rng.uniform(-1.0, 1.0, pts.shape)
+        with self.lock:
+            return np.array([self.tracker_model.pointer_mm(f, hold_s) for f in true])
+
     # --- truth and faults ------------------------------------------------------------
 
     def truth(self) -> Truth:

@@ -87,6 +87,9 @@ class SimTracker:
         # Separate streams, so turning these on leaves every other random draw unchanged.
         self._rot_rng = np.random.default_rng(s_rot)
         self._stamp_rng = np.random.default_rng(s_ts)
+        # Spawned after the others, so the pointer leaves every earlier stream unchanged.
+        (s_ptr,) = seed_seq.spawn(1)
+        self._pointer_rng = np.random.default_rng(s_ptr)
         self.latency_s = params.latency_s
         self.outlier_rate = params.outlier_rate
         self.occluded = False
@@ -105,6 +108,28 @@ class SimTracker:
         """The smooth spatial bias at a base-frame position, mm."""
         ph = self._bias_k.dot(p_base_mm) + self._bias_phase
         return np.cos(ph).dot(self._bias_amp)
+
+    def pointer_mm(self, p_base_mm: Array, hold_s: float) -> Array:
+        """A tracked pointer's tip held at the base-frame point ``p_base_mm`` for
+        ``hold_s`` s: the mean of its frames in the base-marker frame (mm), each frame
+        reported as the tip's (registration, bias, noise, marker orientation noise) plus
+        one seating error per touch (``pointer_error_mm`` 3-D RMS)."""
+        p = self.params
+        if not (math.isfinite(hold_s) and hold_s > 0.0):
+            raise ValueError(f"hold_s must be a finite number > 0, got {hold_s!r}")
+        f = np.asarray(p_base_mm, dtype=float)
+        if f.shape != (3,) or not np.all(np.isfinite(f)):
+            raise ValueError(f"p_base_mm must be 3 finite values, got {p_base_mm!r}")
+        rng = self._pointer_rng
+        n = max(1, round(hold_s * p.rate_hz))
+        seat = rng.normal(scale=p.pointer_error_mm / math.sqrt(3.0), size=3)
+        q = self._R_true.dot(f) + self._t_true + self.bias_mm(f) + seat
+        frames = q + rng.normal(scale=self._noise_sigma_mm, size=(n, 3))
+        if p.marker_rotation_noise_rad > 0.0:
+            d_theta = rng.normal(scale=p.marker_rotation_noise_rad, size=(n, 3))
+            frames = frames + np.cross(d_theta, frames)
+        out: Array = frames.mean(axis=0)
+        return out
 
     def _is_occluded(self, t_s: float) -> bool:
         if self.occluded:

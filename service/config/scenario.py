@@ -465,6 +465,40 @@ class RegistrationSection(_Section):
         return v
 
 
+def _phantom_drawing() -> list[list[float]]:
+    # The eight corners of a 100 mm cube around the paper's cube centre (0, 0, 205) mm:
+    # the divots span the work volume, so a tracker error ε turns the fit by ~ε/100 mm
+    # rad and moves the registration at the tip by about as much as at a divot.
+    return [
+        [sx * 50.0, sy * 50.0, 205.0 + sz * 50.0]
+        for sx in (-1.0, 1.0)
+        for sy in (-1.0, 1.0)
+        for sz in (-1.0, 1.0)
+    ]
+
+
+class PhantomSection(_Section):
+    """The registration phantom for ``contiq calibrate registration --method fiducials``: a
+    rigid part seated on the base's dowel pins, with divots at ``fiducials_mm`` (N×3, the
+    base frame, mm, N ≥ 4, from its drawing) that a tracked pointer touches in turn, held
+    ``hold_s`` s in each (s). Default: the corners of a 100 mm cube around the cube centre."""
+
+    fiducials_mm: list[list[float]] = Field(default_factory=_phantom_drawing)
+    hold_s: float = Field(1.0, gt=0.0, le=60.0)
+
+    @field_validator("fiducials_mm")
+    @classmethod
+    def _points(cls, v: list[list[float]]) -> list[list[float]]:
+        if len(v) < 4:
+            raise ValueError(f"needs at least 4 divots, got {len(v)}")
+        for i, p in enumerate(v):
+            if len(p) != 3:
+                raise ValueError(f"divot {i} must have 3 values (x, y, z mm), got {len(p)}")
+            if not all(math.isfinite(x) for x in p):
+                raise ValueError(f"divot {i} must be finite, got {p!r}")
+        return v
+
+
 class Scenario(_Section):
     version: int = SCHEMA_VERSION
     name: str = "scenario"
@@ -485,6 +519,7 @@ class Scenario(_Section):
     telemetry: TelemetrySection = Field(default_factory=TelemetrySection)
     hardware: HardwareSection | None = None
     registration: RegistrationSection | None = None
+    phantom: PhantomSection = Field(default_factory=PhantomSection)
 
     @model_validator(mode="after")
     def _faults_apart(self) -> Scenario:

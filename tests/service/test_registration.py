@@ -40,7 +40,9 @@ def test_a_flat_set_of_stations_is_refused() -> None:
         fit_registration(base[:3], base[:3])
 
 
-def test_calibrate_registration_on_the_simulator_writes_the_scenario(tmp_path: Path) -> None:
+def test_calibrate_registration_by_the_tip_on_the_simulator_writes_the_scenario(
+    tmp_path: Path,
+) -> None:
     """`contiq calibrate registration` on an unloaded simulator with 3 mm of registration
     error: it visits the stations, reports a residual (the model's own geometric error, of
     the order of a millimetre: a rigid transform cannot absorb it) and writes [registration],
@@ -48,7 +50,8 @@ def test_calibrate_registration_on_the_simulator_writes_the_scenario(tmp_path: P
     src = Path(__file__).resolve().parents[2] / "scenarios" / "paper_closed_0g.toml"
     out = tmp_path / "registered.toml"
     sets = ["--set", "tracker.registration_tol_mm=1.7321", "--set", "seed=11"]
-    assert main(["calibrate", "registration", str(src), "--out", str(out), *sets]) == 0
+    argv = ["calibrate", "registration", str(src), "--method", "tip", "--out", str(out), *sets]
+    assert main(argv) == 0
     sc = load.load_scenario(out, ["tracker.registration_tol_mm=1.7321", "seed=11"])
     assert sc.registration is not None
     assert sc.registration.residual_rms_mm is not None and sc.registration.residual_rms_mm < 2.0
