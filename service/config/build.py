@@ -308,6 +308,10 @@ def safety_params(sc: Scenario) -> SafetyParams:
             runaway_window_s=s.runaway_window_ms * 1e-3,
             runaway_min_motion_mm=s.runaway_min_motion_mm,
             runaway_min_mm=s.runaway_min_mm,
+            motor_following_mm=s.motor_following_mm,
+            motor_following_rad=s.motor_following_rad,
+            motor_following_lag_s=s.motor_following_lag_ms * 1e-3,
+            motor_following_cycles=s.motor_following_cycles,
         )
     except ValueError as exc:
         raise ScenarioError(str(exc)) from None

@@ -237,7 +237,11 @@ class SafetySection(_Section):
     (ms) above it, at once above ``tracking_error_hard_mm`` (mm); a runaway (the tip not
     making the commanded motion: a reversed motor, a slipped transmission) faults when over
     ``runaway_window_ms`` (ms; 0 = off) the model moved ``runaway_min_motion_mm`` (mm) and
-    the tip fell behind or went against it by ``runaway_min_mm`` (mm) and 0.8 of the motion."""
+    the tip fell behind or went against it by ``runaway_min_mm`` (mm) and 0.8 of the motion;
+    a motor that does not follow its setpoints (its encoder off the nominal lag of what was
+    sent by more than ``motor_following_mm`` (mm; ``motor_following_rad`` rad for the
+    rotation) plus ``motor_following_lag_ms`` (ms) of its speed, on
+    ``motor_following_cycles`` cycles in a row; 0 = off) faults."""
 
     stale_hold_ms: float = Field(50.0, gt=0.0)
     stale_fault_ms: float = Field(500.0, gt=0.0)
@@ -255,6 +259,10 @@ class SafetySection(_Section):
     runaway_window_ms: float = Field(0.0, ge=0.0, le=10_000.0)
     runaway_min_motion_mm: float = Field(0.3, ge=0.0)
     runaway_min_mm: float = Field(1.0, ge=0.0)
+    motor_following_mm: float = Field(0.02, gt=0.0, le=100.0)
+    motor_following_rad: float = Field(0.002, gt=0.0, le=1.0)
+    motor_following_lag_ms: float = Field(50.0, gt=0.0, le=1000.0)
+    motor_following_cycles: int = Field(3, ge=0, le=10_000)
 
 
 FaultKind = Literal[

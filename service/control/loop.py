@@ -41,6 +41,7 @@ from service.control.safety import (
     LATE_FRAMES_TO_ESCALATE,
     Governed,
     HoldMonitor,
+    MotorFollowingMonitor,
     OverrunMonitor,
     RunawayMonitor,
     SafetyParams,
@@ -251,6 +252,8 @@ class ServoLoop:
         )
         self.hold_monitor = self._hold_monitor()
         self.error_monitor, self.runaway_monitor = self._error_monitors()
+        self.following_monitor = self._following_monitor()
+        self._following_t_s: float | None = None
         self._late_frames = 0
         self._last_latency_s = 0.0
         self._failed_steps = 0
@@ -292,6 +295,16 @@ class ServoLoop:
             RunawayMonitor(s.runaway_window_s, s.runaway_min_motion_mm, s.runaway_min_mm),
         )
 
+    def _following_monitor(self) -> MotorFollowingMonitor:
+        s = self.safety
+        tol = (s.motor_following_rad,) + (s.motor_following_mm,) * 5
+        return MotorFollowingMonitor(
+            self.estimator.params.actuator_tau_s,
+            tol,
+            s.motor_following_lag_s,
+            s.motor_following_cycles,
+        )
+
     def _escalate(self, reason: str, t: float) -> None:
         """A tracker-side condition that outlasted its hold: PAUSED or FAULT per
         ``safety.stale_action``."""
@@ -329,6 +342,7 @@ class ServoLoop:
             self.safety = safety
             self.hold_monitor = self._hold_monitor()
             self.error_monitor, self.runaway_monitor = self._error_monitors()
+            self.following_monitor = self._following_monitor()
         self.controller.set_limits(self.position_rows, self.velocity_rows)
 
     def set_fixtures(self, fixtures: FixtureSet | None, *, override: bool = False) -> None:
@@ -425,6 +439,7 @@ class ServoLoop:
             self.hold_monitor.reset()
             self.error_monitor.reset()
             self.runaway_monitor.reset()
+            self.following_monitor.reset()
             self._late_frames = 0
             self._failed_steps = 0
         return ev
@@ -566,14 +581,33 @@ class ServoLoop:
 
         # 2. motors
         motors_measured: Array | None = None
+        reading_s: float | None = None
         try:
             mstate = self.link.read_state()
             link_fault = mstate.fault
             motors_measured = mstate.positions
+            reading_s = mstate.timestamp_s
         except Exception as exc:  # a dead link must fault the loop, never crash it
             link_fault = f"link read failed: {exc}"
         if link_fault is not None and self.state.state is not OperatingState.FAULT:
             self.state.fault(f"actuator link: {link_fault}", t)
+        if motors_measured is not None and reading_s is not None and self.state.motion_allowed:
+            # Only a new reading is compared, over the time between readings: a board's
+            # telemetry may skip a cycle or arrive late, and a stale one is the link
+            # monitor's to judge.
+            t_prev = self._following_t_s
+            if t_prev is None or reading_s > t_prev:
+                self._following_t_s = reading_s
+                why = self.following_monitor.record(
+                    0.0 if t_prev is None else reading_s - t_prev,
+                    self.motors_sent,
+                    np.asarray(motors_measured, dtype=float),
+                )
+                if why is not None:
+                    self.state.fault(why, t)
+        elif self._following_t_s is not None:
+            self.following_monitor.reset()
+            self._following_t_s = None
 
         # 3. estimate (the Jacobian at the same χ comes with the tip, for the controller)
         p_model, J = kinematics.tip_and_position_jacobian_chi(self.params, self.chi)

@@ -223,6 +223,12 @@ class SafetyParams:
     runaway_window_s: float
     runaway_min_motion_mm: float
     runaway_min_mm: float
+    #: Motor following (see MotorFollowingMonitor): tolerance of the linear motors (mm) and
+    #: of the rotation (rad), the reading's allowed lateness (s), cycles in a row (0: off).
+    motor_following_mm: float
+    motor_following_rad: float
+    motor_following_lag_s: float
+    motor_following_cycles: int
 
     def __post_init__(self) -> None:
         if not 0.0 < self.stale_hold_s < self.stale_fault_s:
@@ -262,11 +268,81 @@ class SafetyParams:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"safety.{name} must be a finite number >= 0, got {v!r}")
+        for name in ("motor_following_mm", "motor_following_rad", "motor_following_lag_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"safety.{name} must be a finite number > 0, got {v!r}")
+        if self.motor_following_cycles < 0:
+            raise ValueError(
+                f"safety.motor_following_cycles must be >= 0, got {self.motor_following_cycles!r}"
+            )
         if self.solver_error_fault_count < 1:
             raise ValueError(
                 "safety.solver_error_fault_count must be >= 1, got "
                 f"{self.solver_error_fault_count!r}"
             )
+
+
+@dataclass
+class MotorFollowingMonitor:
+    """A motor that does not follow its setpoints (a swapped phase or encoder sign, a
+    stalled drive), seen at the motor itself: each cycle the encoders are compared with
+    what the setpoints sent should have made of them through the motors' nominal
+    first-order lag ``tau_s`` (s),
+
+        m̂ ← m̂ + (1 − e^(−dt/τ)) (s_prev − m̂),   e = m_enc − m̂,
+
+    and a motor whose |e| exceeds ``tol`` (per motor: rad for the rotation, mm otherwise)
+    plus ``lag_s`` (s) times its expected speed |Δm̂|/dt (the time the reading may be
+    late by: the link's delay, the lag model's error) on ``cycles`` cycles in a row is a
+    fault. A reversed motor moves away from its setpoint, so e grows at twice its speed;
+    a tip load, the tracker and the arm's dynamics do not enter (only the motor does), so
+    unlike the tip-level runaway monitor nothing the arm does can trigger it. It cannot
+    see a slipped transmission (the motor turns; the rods do not). ``cycles`` = 0 turns
+    it off. :meth:`reset` re-starts m̂ from the encoders (enable, re-sync)."""
+
+    tau_s: float
+    tol: tuple[float, ...]
+    lag_s: float
+    cycles: int
+    _pred: list[float] | None = None
+    _runs: list[int] = field(default_factory=lambda: [0] * 6)
+
+    def reset(self) -> None:
+        self._pred = None
+        self._runs = [0] * 6
+
+    def record(self, dt_s: float, sent: Array, encoders: Array) -> str | None:
+        """One cycle: ``sent`` the setpoints sent last cycle, ``encoders`` read now."""
+        if self.cycles <= 0:
+            return None
+        enc = encoders.tolist()
+        if self._pred is None or not dt_s > 0.0:
+            self._pred = enc
+            return None
+        a = -math.expm1(-dt_s / self.tau_s) if self.tau_s > 0.0 else 1.0
+        pred, runs, tol = self._pred, self._runs, self.tol
+        slack = self.lag_s / dt_s
+        worst: tuple[int, float, float] | None = None
+        for j, (sj, mj) in enumerate(zip(sent.tolist(), enc, strict=True)):
+            step = a * (sj - pred[j])
+            pred[j] += step
+            e = mj - pred[j]
+            allowed = tol[j] + slack * abs(step)
+            if abs(e) > allowed:
+                runs[j] += 1
+                if runs[j] >= self.cycles and (worst is None or abs(e) > abs(worst[1])):
+                    worst = (j, e, allowed)
+            else:
+                runs[j] = 0
+        if worst is None:
+            return None
+        j, e, allowed = worst
+        unit = "rad" if j == 0 else "mm"
+        return (
+            f"motor {j} does not follow its setpoints: the encoder is {e:+.3f} {unit} off "
+            f"the expected lag (allowed {allowed:.3f} {unit}) for {runs[j]} cycles"
+        )
 
 
 #: Late frames in a row before the latency monitor escalates: one late frame is a hiccup of
