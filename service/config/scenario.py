@@ -238,8 +238,9 @@ class SafetySection(_Section):
     making the commanded motion: a reversed motor, a slipped transmission) faults when over
     ``runaway_window_ms`` (ms; 0 = off) the model moved ``runaway_min_motion_mm`` (mm) and
     the tip fell behind or went against it by ``runaway_min_mm`` (mm) and 0.8 of the motion;
-    a motor that does not follow its setpoints (its encoder off the nominal lag of what was
-    sent by more than ``motor_following_mm`` (mm; ``motor_following_rad`` rad for the
+    a motor that does not follow its setpoints (its encoder off the motors' nominal
+    response to what was sent, a lag of [estimator] ``actuator_tau_s`` held to the motors'
+    rated speed and acceleration, by more than ``motor_following_mm`` (mm; ``motor_following_rad`` rad for the
     rotation) plus ``motor_following_lag_ms`` (ms) of its speed, on
     ``motor_following_cycles`` cycles in a row; 0 = off) faults."""
 

@@ -303,6 +303,8 @@ class ServoLoop:
             tol,
             s.motor_following_lag_s,
             s.motor_following_cycles,
+            tuple(float(v) for v in self.params.motor_speed_max),
+            tuple(float(v) for v in self.params.motor_accel_rated),
         )
 
     def _escalate(self, reason: str, t: float) -> None:
@@ -342,7 +344,8 @@ class ServoLoop:
             self.safety = safety
             self.hold_monitor = self._hold_monitor()
             self.error_monitor, self.runaway_monitor = self._error_monitors()
-            self.following_monitor = self._following_monitor()
+        # The motors' ratings may have changed with the parameters.
+        self.following_monitor = self._following_monitor()
         self.controller.set_limits(self.position_rows, self.velocity_rows)
 
     def set_fixtures(self, fixtures: FixtureSet | None, *, override: bool = False) -> None:

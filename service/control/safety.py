@@ -286,49 +286,60 @@ class SafetyParams:
 @dataclass
 class MotorFollowingMonitor:
     """A motor that does not follow its setpoints (a swapped phase or encoder sign, a
-    stalled drive), seen at the motor itself: each cycle the encoders are compared with
-    what the setpoints sent should have made of them through the motors' nominal
-    first-order lag ``tau_s`` (s),
+    stalled drive), seen at the motor itself: each new encoder reading is compared with
+    what the setpoints sent should have made of it, the motors' nominal response: a
+    first-order lag ``tau_s`` (s) whose speed is held within ``speed_max`` and whose
+    acceleration within ``accel_max`` (per motor: the ratings; rad/s and rad/s² for the
+    rotation, mm otherwise), integrated over the time between readings,
 
-        m̂ ← m̂ + (1 − e^(−dt/τ)) (s_prev − m̂),   e = m_enc − m̂,
+        v ← clip((s_prev − m̂)(1 − e^(−dt/τ))/dt, ±speed_max, v ± accel_max·dt),
+        m̂ ← m̂ + v dt,   e = m_enc − m̂.
 
-    and a motor whose |e| exceeds ``tol`` (per motor: rad for the rotation, mm otherwise)
-    plus ``lag_s`` (s) times its expected speed |Δm̂|/dt (the time the reading may be
-    late by: the link's delay, the lag model's error) on ``cycles`` cycles in a row is a
-    fault. A reversed motor moves away from its setpoint, so e grows at twice its speed;
-    a tip load, the tracker and the arm's dynamics do not enter (only the motor does), so
-    unlike the tip-level runaway monitor nothing the arm does can trigger it. It cannot
-    see a slipped transmission (the motor turns; the rods do not). ``cycles`` = 0 turns
-    it off. :meth:`reset` re-starts m̂ from the encoders (enable, re-sync)."""
+    A motor whose |e| exceeds ``tol`` (per motor: rad for the rotation, mm otherwise) plus
+    ``lag_s`` (s) times its expected speed (the time the reading may be late by: the
+    link's delay, the model's error) on ``cycles`` readings in a row is a fault. A
+    reversed motor moves away from its setpoint, so e grows at twice its speed; the tip,
+    its load and the tracker do not enter (only the motor does), so nothing the arm does
+    can trigger it. It cannot see a slipped transmission (the motor turns; the rods do
+    not). ``cycles`` = 0 turns it off. :meth:`reset` re-starts m̂ from the encoders."""
 
     tau_s: float
     tol: tuple[float, ...]
     lag_s: float
     cycles: int
+    speed_max: tuple[float, ...]
+    accel_max: tuple[float, ...]
     _pred: list[float] | None = None
+    _vel: list[float] = field(default_factory=lambda: [0.0] * 6)
     _runs: list[int] = field(default_factory=lambda: [0] * 6)
 
     def reset(self) -> None:
         self._pred = None
+        self._vel = [0.0] * 6
         self._runs = [0] * 6
 
     def record(self, dt_s: float, sent: Array, encoders: Array) -> str | None:
-        """One cycle: ``sent`` the setpoints sent last cycle, ``encoders`` read now."""
+        """One reading: ``sent`` the setpoints sent before it, ``encoders`` the reading,
+        ``dt_s`` the time since the previous reading (s)."""
         if self.cycles <= 0:
             return None
         enc = encoders.tolist()
         if self._pred is None or not dt_s > 0.0:
             self._pred = enc
+            self._vel = [0.0] * 6
             return None
-        a = -math.expm1(-dt_s / self.tau_s) if self.tau_s > 0.0 else 1.0
-        pred, runs, tol = self._pred, self._runs, self.tol
-        slack = self.lag_s / dt_s
+        decay = -math.expm1(-dt_s / self.tau_s) / dt_s if self.tau_s > 0.0 else 1.0 / dt_s
+        pred, vel, runs, tol = self._pred, self._vel, self._runs, self.tol
         worst: tuple[int, float, float] | None = None
         for j, (sj, mj) in enumerate(zip(sent.tolist(), enc, strict=True)):
-            step = a * (sj - pred[j])
-            pred[j] += step
+            v = (sj - pred[j]) * decay
+            vmax, dv = self.speed_max[j], self.accel_max[j] * dt_s
+            v = min(max(v, -vmax), vmax)
+            v = min(max(v, vel[j] - dv), vel[j] + dv)
+            vel[j] = v
+            pred[j] += v * dt_s
             e = mj - pred[j]
-            allowed = tol[j] + slack * abs(step)
+            allowed = tol[j] + self.lag_s * abs(v)
             if abs(e) > allowed:
                 runs[j] += 1
                 if runs[j] >= self.cycles and (worst is None or abs(e) > abs(worst[1])):
@@ -341,7 +352,7 @@ class MotorFollowingMonitor:
         unit = "rad" if j == 0 else "mm"
         return (
             f"motor {j} does not follow its setpoints: the encoder is {e:+.3f} {unit} off "
-            f"the expected lag (allowed {allowed:.3f} {unit}) for {runs[j]} cycles"
+            f"the expected response (allowed {allowed:.3f} {unit}) for {runs[j]} readings"
         )
 
 

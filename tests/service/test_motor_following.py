@@ -19,6 +19,10 @@ TAU = 0.015
 TOL = (0.002,) + (0.02,) * 5
 
 
+def _monitor(lag_s: float, cycles: int, accel: float = 1e9) -> MotorFollowingMonitor:
+    return MotorFollowingMonitor(TAU, TOL, lag_s, cycles, (1e9,) * 6, (accel,) * 6)
+
+
 def _lagged(setpoints: np.ndarray, m0: np.ndarray) -> np.ndarray:
     """A first-order lag of TAU driven by each setpoint for DT (what the sim's motor does)."""
     a = -math.expm1(-DT / TAU)
@@ -48,12 +52,12 @@ SPEED = np.array([0.5, 10.0, 0.4, -0.4, 0.3, -0.3])  # rad/s, mm/s
 def test_a_motor_that_follows_its_lag_is_never_faulted_even_read_late() -> None:
     sent = _ramp(SPEED, 500)
     enc = _lagged(sent, np.zeros(6))
-    assert _run(MotorFollowingMonitor(TAU, TOL, 0.05, 3), sent, enc) is None
+    assert _run(_monitor(0.05, 3), sent, enc) is None
     # Read 20 ms late (10 cycles): the allowed lateness (50 ms of speed) covers it.
     late = np.vstack([np.repeat(enc[:1], 10, axis=0), enc[:-10]])
-    assert _run(MotorFollowingMonitor(TAU, TOL, 0.05, 3), sent, late) is None
+    assert _run(_monitor(0.05, 3), sent, late) is None
     # ... and without that allowance it would not.
-    assert _run(MotorFollowingMonitor(TAU, TOL, 1e-4, 3), sent, late) is not None
+    assert _run(_monitor(1e-4, 3), sent, late) is not None
 
 
 @pytest.mark.parametrize("j", [0, 1, 3])
@@ -68,7 +72,7 @@ def test_a_reversed_motor_faults_naming_it_and_its_unit(j: int) -> None:
     for k in range(100, 400):
         m = m + a * ((mirror - sent[k - 1, j]) - m)
         enc[k, j] = m
-    hit = _run(MotorFollowingMonitor(TAU, TOL, 0.05, 3), sent, enc)
+    hit = _run(_monitor(0.05, 3), sent, enc)
     assert hit is not None
     k, why = hit
     assert k > 100
@@ -85,13 +89,30 @@ def test_a_stuck_motor_faults_and_cycles_zero_turns_the_monitor_off() -> None:
     sent = _ramp(SPEED, 300)
     enc = _lagged(sent, np.zeros(6))
     enc[150:, 4] = enc[150, 4]
-    hit = _run(MotorFollowingMonitor(TAU, TOL, 0.05, 3), sent, enc)
+    hit = _run(_monitor(0.05, 3), sent, enc)
     assert hit is not None and "motor 4" in hit[1]
-    assert _run(MotorFollowingMonitor(TAU, TOL, 0.05, 0), sent, enc) is None
+    assert _run(_monitor(0.05, 0), sent, enc) is None
+
+
+def test_a_motor_held_to_its_rated_acceleration_is_not_a_fault() -> None:
+    """A setpoint step the motor can only follow at its rated acceleration (the paper's
+    law commands such steps): the expected response is held to the same rating, so the
+    lag behind the setpoint is expected, not a fault; without the rating it would be."""
+    a_max, a = 200.0, -math.expm1(-DT / TAU)
+    sent = np.zeros((200, 6))
+    sent[10:, 3] = 1.0
+    enc, m, v = np.zeros((200, 6)), 0.0, 0.0
+    for k in range(1, 200):
+        want = (sent[k - 1, 3] - m) * a / DT
+        v = min(max(want, v - a_max * DT), v + a_max * DT)
+        m += v * DT
+        enc[k, 3] = m
+    assert _run(_monitor(0.05, 3, accel=a_max), sent, enc) is None
+    assert _run(_monitor(0.05, 3), sent, enc) is not None
 
 
 def test_reset_restarts_the_expectation_from_the_encoders() -> None:
-    mon = MotorFollowingMonitor(TAU, TOL, 0.05, 3)
+    mon = _monitor(0.05, 3)
     mon.record(0.0, np.zeros(6), np.zeros(6))
     mon.reset()
     # After a reset the first reading is taken as it is, wherever the motors stand.
