@@ -240,9 +240,9 @@ class SafetySection(_Section):
     the tip fell behind or went against it by ``runaway_min_mm`` (mm) and 0.8 of the motion;
     a motor that does not follow its setpoints (its encoder off the motors' nominal
     response to what was sent, a lag of [estimator] ``actuator_tau_s`` held to the motors'
-    rated speed and acceleration, by more than ``motor_following_mm`` (mm; ``motor_following_rad`` rad for the
-    rotation) plus ``motor_following_lag_ms`` (ms) of its speed, on
-    ``motor_following_cycles`` cycles in a row; 0 = off) faults."""
+    rated speed and acceleration, by more than ``motor_following_mm`` (mm;
+    ``motor_following_rad`` rad for the rotation) plus ``motor_following_lag_ms`` (ms) of
+    its speed, on ``motor_following_cycles`` readings in a row; 0 = off) faults."""
 
     stale_hold_ms: float = Field(50.0, gt=0.0)
     stale_fault_ms: float = Field(500.0, gt=0.0)
