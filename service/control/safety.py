@@ -293,9 +293,11 @@ class MotorFollowingMonitor:
     rotation, mm otherwise), integrated over the time between readings,
 
         v ← clip((s_prev − m̂)(1 − e^(−dt/τ))/dt, ±speed_max, v ± accel_max·dt),
-        m̂ ← m̂ + v dt,   e = m_enc − m̂.
+        m̂ ← m̂ + v dt,   e = |s − m_enc| − |s − m̂|   (s the newest setpoint sent).
 
-    A motor whose |e| exceeds ``tol`` (per motor: rad for the rotation, mm otherwise) plus
+    A motor farther from its setpoint than expected (e > 0: one ahead of the model, a
+    faster drive than the nominal lag, is following) by more than ``tol`` (per motor: rad
+    for the rotation, mm otherwise) plus
     ``lag_s`` (s) times its expected speed (the time the reading may be late by: the
     link's delay, the model's error) on ``cycles`` readings in a row is a fault. A
     reversed motor moves away from its setpoint, so e grows at twice its speed; the tip,
@@ -338,11 +340,13 @@ class MotorFollowingMonitor:
             v = min(max(v, vel[j] - dv), vel[j] + dv)
             vel[j] = v
             pred[j] += v * dt_s
-            e = mj - pred[j]
+            # Farther from the setpoint than expected: a motor ahead of the model (a faster
+            # drive than the nominal lag) is not failing to follow.
+            e = abs(sj - mj) - abs(sj - pred[j])
             allowed = tol[j] + self.lag_s * abs(v)
-            if abs(e) > allowed:
+            if e > allowed:
                 runs[j] += 1
-                if runs[j] >= self.cycles and (worst is None or abs(e) > abs(worst[1])):
+                if runs[j] >= self.cycles and (worst is None or e > worst[1]):
                     worst = (j, e, allowed)
             else:
                 runs[j] = 0
@@ -351,8 +355,9 @@ class MotorFollowingMonitor:
         j, e, allowed = worst
         unit = "rad" if j == 0 else "mm"
         return (
-            f"motor {j} does not follow its setpoints: the encoder is {e:+.3f} {unit} off "
-            f"the expected response (allowed {allowed:.3f} {unit}) for {runs[j]} readings"
+            f"motor {j} does not follow its setpoints: the encoder is {e:.3f} {unit} farther "
+            f"from its setpoint than expected (allowed {allowed:.3f} {unit}) for {runs[j]} "
+            "readings"
         )
 
 
