@@ -157,8 +157,8 @@ class EstimatorSection(_Section):
     id_fallback: Literal["nominal", "none"] = "nominal"
     id_blend_s: float = Field(0.5, ge=0.0, le=600.0)
     smooth_hz: float = Field(20.0, ge=0.0, le=1000.0)
-    hunt_rate_mm_s: float = Field(0.0, ge=0.0, le=10_000.0)
-    hunt_window_s: float = Field(2.0, gt=0.0, le=600.0)
+    hunt_rate_mm_s: float = Field(20.0, ge=0.0, le=10_000.0)
+    hunt_window_s: float = Field(5.0, gt=0.0, le=600.0)
     id_noise_mm: float = Field(0.1, gt=0.0, le=10.0)
     id_q_omega_rel: float = Field(0.005, ge=0.0, le=1.0)
     id_q_zeta: float = Field(0.002, ge=0.0, le=1.0)

@@ -274,4 +274,5 @@ def test_the_hunting_guard_is_validated_and_names_its_field() -> None:
         dataclasses.replace(PARAMS, hunt_rate_mm_s=-1.0)
     with pytest.raises(ValueError, match="hunt_window_s"):
         dataclasses.replace(PARAMS, hunt_window_s=float("nan"))
-    assert PARAMS.hunt_rate_mm_s == 0.0  # the schema's default: off
+    # The schema's default: on, at 20 mm/s over 5 s (docs/control.md).
+    assert (PARAMS.hunt_rate_mm_s, PARAMS.hunt_window_s) == (20.0, 5.0)
