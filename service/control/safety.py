@@ -332,23 +332,35 @@ class MotorFollowingMonitor:
             return None
         decay = -math.expm1(-dt_s / self.tau_s) / dt_s if self.tau_s > 0.0 else 1.0 / dt_s
         pred, vel, runs, tol = self._pred, self._vel, self._runs, self.tol
+        lag, vmaxs, amaxs = self.lag_s, self.speed_max, self.accel_max
         worst: tuple[int, float, float] | None = None
-        for j, (sj, mj) in enumerate(zip(sent.tolist(), enc, strict=True)):
-            v = (sj - pred[j]) * decay
-            vmax, dv = self.speed_max[j], self.accel_max[j] * dt_s
-            v = min(max(v, -vmax), vmax)
-            v = min(max(v, vel[j] - dv), vel[j] + dv)
+        # Branches rather than min/max calls: this runs on every cycle.
+        for j, sj in enumerate(sent.tolist()):
+            p = pred[j]
+            v = (sj - p) * decay
+            vmax = vmaxs[j]
+            if v > vmax:
+                v = vmax
+            elif v < -vmax:
+                v = -vmax
+            dv = amaxs[j] * dt_s
+            vp = vel[j]
+            if v > vp + dv:
+                v = vp + dv
+            elif v < vp - dv:
+                v = vp - dv
             vel[j] = v
-            pred[j] += v * dt_s
+            p += v * dt_s
+            pred[j] = p
             # Farther from the setpoint than expected: a motor ahead of the model (a faster
             # drive than the nominal lag) is not failing to follow.
-            e = abs(sj - mj) - abs(sj - pred[j])
-            allowed = tol[j] + self.lag_s * abs(v)
+            e = abs(sj - enc[j]) - abs(sj - p)
+            allowed = tol[j] + lag * abs(v)
             if e > allowed:
                 runs[j] += 1
                 if runs[j] >= self.cycles and (worst is None or e > worst[1]):
                     worst = (j, e, allowed)
-            else:
+            elif runs[j]:
                 runs[j] = 0
         if worst is None:
             return None
