@@ -559,6 +559,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
                 "marker_from_base_mm": tv,
                 "residual_rms_mm": report["residual_rms_mm"],
             }
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(tomlwrite.dumps(data), encoding="utf-8")
         print(f"wrote {args.out}", file=sys.stderr)
     return 0
