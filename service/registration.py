@@ -159,7 +159,7 @@ def run_fiducial_registration(sc: Scenario, points_mm: np.ndarray | None = None)
             f"registration by fiducials: {measured.shape[0]} points measured for "
             f"{drawing.shape[0]} divots"
         )
-    return fit_registration(drawing, measured)
+    return fit_registration(drawing, measured, planar_ok=True)
 
 
 __all__ = ["PointsInputError", "read_points", "run_fiducial_registration", "run_registration"]

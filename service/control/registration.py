@@ -74,6 +74,7 @@ def fit_registration(
     min_spread_mm: float = 10.0,
     prior: tuple[Array, float] | None = None,
     noise_mm: float = 1.0,
+    planar_ok: bool = False,
 ) -> RegistrationFit:
     """(R, t) with marker ≈ R base + t from matched points (N×3 each, N ≥ 4).
 
@@ -81,7 +82,10 @@ def fit_registration(
     (the nominal one) with that standard deviation, against station residuals of
     ``noise_mm``; the translation is free. The model's own geometric error (a millimetre
     or more, pose dependent) would otherwise be taken for a rotation (seen on the
-    simulator at an error scale of 2: tens of mrad about z, worse than the nominal)."""
+    simulator at an error scale of 2: tens of mrad about z, worse than the nominal).
+
+    ``planar_ok``: points on a plane are enough (three not on a line fix a rotation; a
+    phantom's divots on one plate), so the spread refused is the second-thinnest one."""
     x = np.asarray(base_mm, dtype=float)
     y = np.asarray(marker_mm, dtype=float)
     if x.shape != y.shape or x.ndim != 2 or x.shape[1] != 3 or x.shape[0] < 4:
@@ -91,8 +95,15 @@ def fit_registration(
     if not (np.isfinite(x).all() and np.isfinite(y).all()):
         raise RegistrationError("registration: non-finite points")
     xc, yc = x.mean(axis=0), y.mean(axis=0)
-    spread = float(np.linalg.svd(x - xc, compute_uv=False)[-1])
-    if spread < min_spread_mm:
+    sv = np.linalg.svd(x - xc, compute_uv=False)
+    spread = float(sv[-1])
+    if planar_ok and float(sv[-2]) < min_spread_mm:
+        raise RegistrationError(
+            f"registration: the points span {float(sv[-2]):.2f} mm across their line "
+            f"(< {min_spread_mm:g} mm): the rotation about it is not determined; use points "
+            "that are not all on one line"
+        )
+    if not planar_ok and spread < min_spread_mm:
         raise RegistrationError(
             f"registration: the stations span {spread:.2f} mm in their thinnest direction "
             f"(< {min_spread_mm:g} mm): the rotation is not determined; use stations that "

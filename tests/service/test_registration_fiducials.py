@@ -15,6 +15,7 @@ from drivers.sim.tracker import registration_matrix
 from service.cli import main
 from service.config import build, load
 from service.config.scenario import ScenarioError
+from service.control.registration import RegistrationError
 from service.registration import PointsInputError, read_points, run_fiducial_registration
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -51,6 +52,22 @@ def test_the_phantom_finds_the_true_registration_whatever_the_arms_own_error(
     err = _error_at_cube_mm(T_true, fit.marker_from_base)
     assert err.max() < 0.3, err.max()
     assert fit.residual_rms_mm < 0.5
+
+
+def test_a_flat_phantom_is_enough_and_a_line_of_divots_is_refused() -> None:
+    """Divots on one plate (a plane) fix the rotation; on one line they do not."""
+    plate = [[-60.0, -40.0, 205.0], [60.0, -40.0, 205.0], [60.0, 40.0, 205.0],
+             [-60.0, 40.0, 205.0], [0.0, 0.0, 205.0]]  # fmt: skip
+    sets = ["seed=3", "tracker.registration_tol_mm=1.7321", f"phantom.fiducials_mm={plate}"]
+    sc = load.load_scenario(SCENARIO, sets)
+    fit = run_fiducial_registration(sc)
+    _, robot, _ = build.simulated_robot(sc)
+    err = _error_at_cube_mm(robot.tracker_model.marker_from_base_true, fit.marker_from_base)
+    assert err.max() < 0.5, err.max()
+    line = [[x, 0.0, 205.0] for x in (-60.0, -20.0, 20.0, 60.0)]
+    sc_line = load.load_scenario(SCENARIO, [f"phantom.fiducials_mm={line}"])
+    with pytest.raises(RegistrationError, match="not all on one line"):
+        run_fiducial_registration(sc_line)
 
 
 def test_touching_the_phantom_changes_no_other_draw_of_the_simulator() -> None:
