@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import kinematics
-from drivers.interfaces import ActuatorLink, Clock, Tracker, TrackerSample
+from drivers.interfaces import ActuatorLink, Clock, MotorState, Tracker, TrackerSample
 from kinematics import LinearRows, ManipulatorParams
 from qp.fixtures import FixtureSet
 from service.control.compensation import BacklashCompensationParams, BacklashCompensator
@@ -583,28 +583,26 @@ class ServoLoop:
                     meas_pos = sample.position_mm
 
         # 2. motors
-        motors_measured: Array | None = None
-        reading_s: float | None = None
+        mstate: MotorState | None = None
         try:
             mstate = self.link.read_state()
             link_fault = mstate.fault
-            motors_measured = mstate.positions
-            reading_s = mstate.timestamp_s
         except Exception as exc:  # a dead link must fault the loop, never crash it
             link_fault = f"link read failed: {exc}"
+        motors_measured = None if mstate is None else mstate.positions
         if link_fault is not None and self.state.state is not OperatingState.FAULT:
             self.state.fault(f"actuator link: {link_fault}", t)
-        if motors_measured is not None and reading_s is not None and self.state.motion_allowed:
+        if mstate is not None and self.state.motion_allowed:
             # Only a new reading is compared, over the time between readings: a board's
             # telemetry may skip a cycle or arrive late, and a stale one is the link
             # monitor's to judge.
             t_prev = self._following_t_s
-            if t_prev is None or reading_s > t_prev:
-                self._following_t_s = reading_s
+            if t_prev is None or mstate.timestamp_s > t_prev:
+                self._following_t_s = mstate.timestamp_s
                 why = self.following_monitor.record(
-                    0.0 if t_prev is None else reading_s - t_prev,
+                    0.0 if t_prev is None else mstate.timestamp_s - t_prev,
                     self.motors_sent,
-                    np.asarray(motors_measured, dtype=float),
+                    np.asarray(mstate.positions, dtype=float),
                 )
                 if why is not None:
                     self.state.fault(why, t)

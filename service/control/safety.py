@@ -334,7 +334,10 @@ class MotorFollowingMonitor:
         pred, vel, runs, tol = self._pred, self._vel, self._runs, self.tol
         lag, vmaxs, amaxs = self.lag_s, self.speed_max, self.accel_max
         worst: tuple[int, float, float] | None = None
-        # Branches rather than min/max calls: this runs on every cycle.
+        # The drives' rated response, as the board's data sheet gives it; the simulator's
+        # transmission integrates the same law for its own (true) motors, and the two stay
+        # separate: the controller must not borrow the plant's model. Branches rather than
+        # min/max calls: this runs on every cycle.
         for j, sj in enumerate(sent.tolist()):
             p = pred[j]
             v = (sj - p) * decay
