@@ -42,6 +42,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from service.control import kernels
+
 Array = NDArray[np.float64]
 
 # Only the four bending sliders have backlash (the paper: "the backlashes only existed in the
@@ -137,19 +139,18 @@ class BacklashCompensator:
     ``offset_mm`` (mm), both (6,) in motor order (zero on the feed and rotation motors)."""
 
     params: BacklashCompensationParams
-    # Plain floats (six numbers each): numpy's per-element access would cost more than the
-    # arithmetic of four sliders.
-    _direction: list[float] = field(default_factory=lambda: [0.0] * 6)
-    _offset: list[float] = field(default_factory=lambda: [0.0] * 6)
-    _speed: list[float] = field(default_factory=lambda: [0.0] * 6)
+    # float64 (6,) arrays, updated in place by the compiled kernel (service.control.kernels).
+    _direction: Array = field(default_factory=lambda: np.zeros(6))
+    _offset: Array = field(default_factory=lambda: np.zeros(6))
+    _speed: Array = field(default_factory=lambda: np.zeros(6))
 
     @property
     def direction(self) -> Array:
-        return np.array(self._direction)
+        return self._direction.copy()
 
     @property
     def offset_mm(self) -> Array:
-        return np.array(self._offset)
+        return self._offset.copy()
 
     def __post_init__(self) -> None:
         # The force law's flank position −F̂_j/S_jj = Σ_k (S_jk/S_jj) m_k − g_j/S_jj, as an
@@ -162,6 +163,12 @@ class BacklashCompensator:
                 d = float(row[j])
                 a0, a1, a2, a3 = (float(x) / d for x in row)
                 self._flank_rows.append((a0, a1, a2, a3, float(f.gravity_force_N[j]) / d))
+        # The kernel's constant arguments.
+        self._widths = np.array(self.params.per_slider_mm, dtype=float)
+        self._off = float(np.max(self._widths)) == 0.0
+        self._flank_flat = np.array(self._flank_rows, dtype=float).ravel()
+        accel = self.params.accel_mm_s2
+        self._accel = math.nan if accel is None else float(accel)
 
     def flank_mm(self, motors: Array) -> list[float] | None:
         """Where the nominal rod force puts each bending slider's carriage relative to its
@@ -173,7 +180,31 @@ class BacklashCompensator:
         return [a0 * m2 + a1 * m3 + a2 * m4 + a3 * m5 - b for a0, a1, a2, a3, b in self._flank_rows]
 
     def apply(self, motors: Array, motor_rates: Array, dt_s: float) -> Array:
-        """Motor setpoints with the slewing half-play offset added on the bending sliders."""
+        """Motor setpoints with the slewing half-play offset added on the bending sliders
+        (float64 (6,) arrays; compiled: ``kernels.backlash_apply``, the arithmetic of
+        :meth:`apply_reference`)."""
+        if self._off:
+            return motors
+        p = self.params
+        out: Array = kernels.backlash_apply(
+            motors,
+            motor_rates,
+            dt_s,
+            self._direction,
+            self._offset,
+            self._speed,
+            self._widths,
+            p.rate_mm_s,
+            self._accel,
+            p.deadband_mm_s,
+            self._share,
+            self._flank_flat,
+        )
+        return out
+
+    def apply_reference(self, motors: Array, motor_rates: Array, dt_s: float) -> Array:
+        """:meth:`apply` in plain Python (the readable reference the kernel is tested
+        against)."""
         widths = self.params.per_slider_mm
         if max(widths) == 0.0:
             return motors
@@ -181,11 +212,11 @@ class BacklashCompensator:
         step = rate * dt_s
         accel = self.params.accel_mm_s2
         dv = 0.0 if accel is None else accel * dt_s
-        speed = self._speed
+        speed = self._speed.tolist()
         band = self.params.deadband_mm_s
         rates = motor_rates.tolist()
-        direction = self._direction
-        offset = self._offset
+        direction = self._direction.tolist()
+        offset = self._offset.tolist()
         flank = self.flank_mm(motors)
         share = self._share
         for k, i in enumerate(BENDING_MOTORS):
@@ -216,4 +247,5 @@ class BacklashCompensator:
             v = speed[i] + min(max(v_want - speed[i], -dv), dv)
             offset[i] += v * dt_s
             speed[i] = v
+        self._direction[:], self._offset[:], self._speed[:] = direction, offset, speed
         return np.asarray(motors, dtype=float) + np.array(offset)

@@ -47,7 +47,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from drivers.interfaces import TrackerSample
-from service.control.identification import IdentificationParams, ResponseState, TipIdentifier
+from service.control import kernels
+from service.control.identification import IdentificationParams, TipIdentifier
 
 Array = NDArray[np.float64]
 
@@ -138,18 +139,18 @@ class TipEstimator:
     _pos: list[float] | None = None
     _vel: list[float] | None = None
     _t_prev: float | None = None
-    # With identification: the identifier and the response it is fitted on.
+    # With identification: the identifier; the response it is fitted on and, beside it, the
+    # response of the model in use ("nominal" fallback: the nominal model blended toward the
+    # identified one while that is trusted) and that model (rad/s, ζ), packed for the
+    # compiled kernel (service.control.kernels: the ``P_*`` layout of two
+    # ``ResponseState``s); started by the first cycle.
     ident: TipIdentifier | None = None
-    _resp: ResponseState | None = None
-    # The response of the model in use beside it ("nominal" fallback: the nominal model
-    # blended toward the identified one while that is trusted), and that model (rad/s, ζ).
-    _ctl: ResponseState | None = None
-    _w_used: float = 0.0
-    _z_used: float = 0.0
-    # The correction as the estimate uses it (smooth_hz > 0) and its rate.
-    _c_smooth: list[float] | None = None
-    _c_rate: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
-    _t_smooth: float | None = None
+    _pk: Array = field(default_factory=lambda: np.zeros(kernels.P_LEN))
+    _pk_started: bool = False
+    # The correction as the estimate uses it (smooth_hz > 0), its rate and the time, packed
+    # (kernels.S_*); started by the first synced cycle.
+    _sm: Array = field(default_factory=lambda: np.zeros(kernels.S_LEN))
+    _sm_on: bool = False
     #: (acquisition time, expected tip, measured tip) of the newest frame compared.
     last_pair: tuple[float, Array, Array] | None = None
     # The hunting guard: the mean square of the correction's rate ((mm/s)²), and since when
@@ -167,8 +168,8 @@ class TipEstimator:
             self.ident = TipIdentifier(
                 idp, 2.0 * math.pi * self.params.plant_hz, self.params.plant_damping
             )
-        self._w_used = 2.0 * math.pi * self.params.plant_hz
-        self._z_used = self.params.plant_damping
+        self._pk[kernels.P_W] = 2.0 * math.pi * self.params.plant_hz
+        self._pk[kernels.P_Z] = self.params.plant_damping
 
     @property
     def trusted(self) -> bool:
@@ -184,7 +185,7 @@ class TipEstimator:
         if self.hunting_since_s is not None:
             return 0.0, 0.0
         if self.params.fallback == "nominal":
-            return self._w_used, self._z_used
+            return float(self._pk[kernels.P_W]), float(self._pk[kernels.P_Z])
         if self.ident.trusted:
             return self.ident.omega, self.ident.zeta
         return 0.0, 0.0
@@ -204,7 +205,7 @@ class TipEstimator:
         u = np.asarray(p_model_mm, dtype=float)
         uu = u.tolist()
         if self.ident is not None:
-            return self._predicted_identified(t_s, uu)
+            return self._predicted_identified(t_s, u)
         if self._lag is None or self._pos is None or self._vel is None or self._t_prev is None:
             self._lag, self._pos, self._vel = list(uu), list(uu), [0.0, 0.0, 0.0]
             self._t_prev = t_s
@@ -239,28 +240,29 @@ class TipEstimator:
                 pos[i] = pos[i] + h * vel[i]
         return np.array(pos)
 
-    def _predicted_identified(self, t_s: float, uu: list[float]) -> Array:
+    def _predicted_identified(self, t_s: float, u: Array) -> Array:
         """The response with the identifier's current ω, ζ, and its sensitivities: the
         history row (lag, x, x', S_ω, S_ζ, the lag's rate; then the nominal response's
-        position and rate: 24 numbers)."""
+        position and rate: 24 numbers). The arithmetic is ``ResponseState``'s (the
+        reference), compiled: ``kernels.predicted_identified``."""
         assert self.ident is not None
         prm = self.params
-        if self._resp is None or self._ctl is None:
-            self._resp = ResponseState(uu, t_s)
-            self._ctl = ResponseState(uu, t_s)
-        else:
-            dt = max(t_s - self._ctl.t_s, 0.0)
-            self._resp.advance(t_s, uu, prm.actuator_tau_s, self.ident.omega, self.ident.zeta)
-            if self.ident.trusted:
-                w_to, z_to = self.ident.omega, self.ident.zeta
-            else:
-                w_to, z_to = 2.0 * math.pi * prm.plant_hz, prm.plant_damping
-            a = 1.0 - math.exp(-dt / prm.blend_s) if prm.blend_s > 0.0 else 1.0
-            self._w_used += a * (w_to - self._w_used)
-            self._z_used += a * (z_to - self._z_used)
-            self._ctl.advance(t_s, uu, prm.actuator_tau_s, self._w_used, self._z_used)
-        row = self._resp.row(uu, prm.actuator_tau_s)
-        return np.array([*row, *self._ctl.pos, *self._ctl.vel])
+        ident = self.ident
+        row: Array = kernels.predicted_identified(
+            self._pk,
+            not self._pk_started,
+            t_s,
+            u,
+            prm.actuator_tau_s,
+            ident.omega,
+            ident.zeta,
+            ident.trusted,
+            2.0 * math.pi * prm.plant_hz,
+            prm.plant_damping,
+            prm.blend_s,
+        )
+        self._pk_started = True
+        return row
 
     def record_model(self, t_s: float, p_model_mm: Array) -> None:
         """Remember the (expected response to the) model tip at loop time ``t_s``; call once
@@ -287,9 +289,9 @@ class TipEstimator:
             return
         dt = max(t_s - self._t_hunt, 0.0)
         self._t_hunt = t_s
-        r = self._c_rate
+        r0, r1, r2 = self._sm[kernels.S_RATE : kernels.S_RATE + 3].tolist()
         k = 1.0 - math.exp(-dt / self.params.hunt_window_s)
-        self._hunt_ms += k * (r[0] * r[0] + r[1] * r[1] + r[2] * r[2] - self._hunt_ms)
+        self._hunt_ms += k * (r0 * r0 + r1 * r1 + r2 * r2 - self._hunt_ms)
         if self._hunt_ms <= self.params.hunt_rate_mm_s**2:
             return
         assert self.ident is not None  # the caller watches only with identification
@@ -301,21 +303,14 @@ class TipEstimator:
         """Carry the applied correction toward c through a critically damped second-order
         filter (ω_s = 2π smooth_hz): a new frame's step of c becomes an S-curve, so the
         command's acceleration stays continuous."""
-        c = self.correction_mm.tolist()
-        if self._c_smooth is None or self._t_smooth is None or not self._synced:
-            self._c_smooth, self._t_smooth = c, t_s
-            self._c_rate = [0.0, 0.0, 0.0]
+        sm = self._sm
+        if not self._sm_on or not self._synced:
+            sm[kernels.S_C : kernels.S_C + 3] = self.correction_mm
+            sm[kernels.S_RATE : kernels.S_RATE + 3] = 0.0
+            sm[kernels.S_T] = t_s
+            self._sm_on = True
             return
-        dt = max(t_s - self._t_smooth, 0.0)
-        self._t_smooth = t_s
-        w = 2.0 * math.pi * self.params.smooth_hz
-        n = max(1, math.ceil(dt * w * 10.0))
-        h = dt / n
-        cs, cr = self._c_smooth, self._c_rate
-        for _ in range(n):
-            for i in range(3):
-                cr[i] += h * (w * w * (c[i] - cs[i]) - 2.0 * w * cr[i])
-                cs[i] += h * cr[i]
+        kernels.smooth_advance(sm, t_s, self.correction_mm, 2.0 * math.pi * self.params.smooth_hz)
 
     def _reference_at(self, t_s: float) -> Array | None:
         """What a frame acquired at ``t_s`` is compared with: the expected response in
@@ -472,12 +467,12 @@ class TipEstimator:
         """How fast the applied correction moves the estimate by itself (mm/s), with no
         command: the smoothing filter's rate when ``smooth_hz`` > 0; None without smoothing
         (c is then constant between frames and steps at a frame, a jump with no rate)."""
-        if self.params.smooth_hz > 0.0 and self._c_smooth is not None:
-            return np.array(self._c_rate)
+        if self.params.smooth_hz > 0.0 and self._sm_on:
+            return self._sm[kernels.S_RATE : kernels.S_RATE + 3].copy()
         return None
 
     def estimate(self, p_model_mm: Array) -> Array:
         """p̂ = p_model + c (c through the smoothing filter when ``smooth_hz`` > 0)."""
-        if self.params.smooth_hz > 0.0 and self._c_smooth is not None:
-            return np.asarray(p_model_mm, dtype=float) + np.array(self._c_smooth)
+        if self.params.smooth_hz > 0.0 and self._sm_on:
+            return np.asarray(p_model_mm, dtype=float) + self._sm[kernels.S_C : kernels.S_C + 3]
         return np.asarray(p_model_mm, dtype=float) + self.correction_mm

@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from kinematics import LinearRows
+from service.control import kernels
 from service.control.compiled import rows_hold, step_keeps_rows
 
 Array = NDArray[np.float64]
@@ -311,33 +312,74 @@ class MotorFollowingMonitor:
     cycles: int
     speed_max: tuple[float, ...]
     accel_max: tuple[float, ...]
-    _pred: list[float] | None = None
-    _vel: list[float] = field(default_factory=lambda: [0.0] * 6)
-    _runs: list[int] = field(default_factory=lambda: [0] * 6)
+    # float64 / int64 (6,) arrays, updated in place by the compiled kernel; _started False
+    # until the first reading (or after a reset).
+    _pred: Array = field(default_factory=lambda: np.zeros(6))
+    _vel: Array = field(default_factory=lambda: np.zeros(6))
+    _runs: NDArray[np.int64] = field(default_factory=lambda: np.zeros(6, dtype=np.int64))
+    _started: bool = False
+
+    def __post_init__(self) -> None:
+        self._tol = np.array(self.tol, dtype=float)
+        self._vmax = np.array(self.speed_max, dtype=float)
+        self._amax = np.array(self.accel_max, dtype=float)
+        self._worst = np.zeros(2)
 
     def reset(self) -> None:
-        self._pred = None
-        self._vel = [0.0] * 6
-        self._runs = [0] * 6
+        self._started = False
+        self._vel[:] = 0.0
+        self._runs[:] = 0
+
+    def _decay(self, dt_s: float) -> float:
+        return -math.expm1(-dt_s / self.tau_s) / dt_s if self.tau_s > 0.0 else 1.0 / dt_s
+
+    def _start(self, encoders: Array) -> None:
+        self._pred[:] = encoders
+        self._vel[:] = 0.0
+        self._started = True
 
     def record(self, dt_s: float, sent: Array, encoders: Array) -> str | None:
         """One reading: ``sent`` the setpoints sent before it, ``encoders`` the reading,
-        ``dt_s`` the time since the previous reading (s)."""
+        ``dt_s`` the time since the previous reading (s). The per-motor loop is compiled
+        (``kernels.following_record``, the arithmetic of :meth:`record_reference`)."""
+        if self.cycles <= 0:
+            return None
+        if not self._started or not dt_s > 0.0:
+            self._start(encoders)
+            return None
+        j = kernels.following_record(
+            self._pred, self._vel, self._runs, self._tol, self._vmax, self._amax,
+            self.lag_s, self.cycles, dt_s, self._decay(dt_s), sent, encoders, self._worst,
+        )  # fmt: skip
+        if j < 0:
+            return None
+        e, allowed = self._worst.tolist()
+        return self._reason(j, e, allowed)
+
+    def _reason(self, j: int, e: float, allowed: float) -> str:
+        unit = "rad" if j == 0 else "mm"
+        return (
+            f"motor {j} does not follow its setpoints: the encoder is {e:.3f} {unit} farther "
+            f"from its setpoint than expected (allowed {allowed:.3f} {unit}) for "
+            f"{int(self._runs[j])} readings"
+        )
+
+    def record_reference(self, dt_s: float, sent: Array, encoders: Array) -> str | None:
+        """:meth:`record` in plain Python (the readable reference the kernel is tested
+        against)."""
         if self.cycles <= 0:
             return None
         enc = encoders.tolist()
-        if self._pred is None or not dt_s > 0.0:
-            self._pred = enc
-            self._vel = [0.0] * 6
+        if not self._started or not dt_s > 0.0:
+            self._start(encoders)
             return None
-        decay = -math.expm1(-dt_s / self.tau_s) / dt_s if self.tau_s > 0.0 else 1.0 / dt_s
-        pred, vel, runs, tol = self._pred, self._vel, self._runs, self.tol
-        lag, vmaxs, amaxs = self.lag_s, self.speed_max, self.accel_max
+        decay = self._decay(dt_s)
+        pred, vel, runs = self._pred.tolist(), self._vel.tolist(), self._runs.tolist()
+        tol, lag, vmaxs, amaxs = self.tol, self.lag_s, self.speed_max, self.accel_max
         worst: tuple[int, float, float] | None = None
         # The drives' rated response, as the board's data sheet gives it; the simulator's
         # transmission integrates the same law for its own (true) motors, and the two stay
-        # separate: the controller must not borrow the plant's model. Branches rather than
-        # min/max calls: this runs on every cycle.
+        # separate: the controller must not borrow the plant's model.
         for j, sj in enumerate(sent.tolist()):
             p = pred[j]
             v = (sj - p) * decay
@@ -365,15 +407,10 @@ class MotorFollowingMonitor:
                     worst = (j, e, allowed)
             elif runs[j]:
                 runs[j] = 0
+        self._pred[:], self._vel[:], self._runs[:] = pred, vel, runs
         if worst is None:
             return None
-        j, e, allowed = worst
-        unit = "rad" if j == 0 else "mm"
-        return (
-            f"motor {j} does not follow its setpoints: the encoder is {e:.3f} {unit} farther "
-            f"from its setpoint than expected (allowed {allowed:.3f} {unit}) for {runs[j]} "
-            "readings"
-        )
+        return self._reason(*worst)
 
 
 #: Late frames in a row before the latency monitor escalates: one late frame is a hiccup of

@@ -1,0 +1,298 @@
+"""Compiled (numba) per-cycle arithmetic of the estimator, the backlash compensation and the
+motor-following monitor.
+
+Each kernel does exactly the operations of the plain-Python code it replaces, in the same
+order, on packed float64 state arrays; compiled without fast-math, every product, sum,
+``exp`` and ``sqrt`` is the same IEEE operation, so the results agree to the last bit
+(tests/service/test_kernels.py holds each kernel to its Python reference, which stays:
+``identification.ResponseState``, ``compensation.apply_reference``,
+``safety.MotorFollowingMonitor.record_reference``). Why compiled: these are loops over three
+or six plain floats that run on every 2 ms cycle, where the interpreter's cost (~15-25 µs a
+cycle for the three) was most of the loop's compute.
+
+Python's ``min``/``max`` are written out as the branches they are (``max(a, b)`` is ``b if
+b > a else a``), so even the sign of a zero is the same.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, types
+from numpy.typing import NDArray
+
+from kinematics.compiled import F8, VECTOR
+
+Array = NDArray[np.float64]
+
+_WVEC = types.Array(types.float64, 1, "C")
+_IVEC = types.Array(types.int64, 1, "C")
+_B = types.boolean
+
+#: Layout of one expected response (``ResponseState``) in a packed array: the time, then
+#: lag, position, velocity, S_ω, Ṡ_ω, S_ζ, Ṡ_ζ (three each).
+R_T, R_LAG, R_POS, R_VEL, R_SW, R_SWD, R_SZ, R_SZD = 0, 1, 4, 7, 10, 13, 16, 19
+R_LEN = 22
+#: The estimator's identified-response state: the identified response, the response of the
+#: model in use, and that model's ω (rad/s) and ζ.
+P_RESP, P_CTL, P_W, P_Z = 0, R_LEN, 2 * R_LEN, 2 * R_LEN + 1
+P_LEN = 2 * R_LEN + 2
+
+
+@njit(cache=True)
+def _pmax(a: float, b: float) -> float:
+    # Python's max(a, b): the first unless the second is larger.
+    return b if b > a else a
+
+
+@njit(cache=True)
+def _pmin(a: float, b: float) -> float:
+    return b if b < a else a
+
+
+@njit(cache=True)
+def response_init(st: Array, o: int, t_s: float, u: Array) -> None:
+    """``ResponseState(u, t_s)`` into ``st[o : o + R_LEN]``."""
+    st[o + R_T] = t_s
+    for i in range(3):
+        st[o + R_LAG + i] = u[i]
+        st[o + R_POS + i] = u[i]
+        st[o + R_VEL + i] = 0.0
+        st[o + R_SW + i] = 0.0
+        st[o + R_SWD + i] = 0.0
+        st[o + R_SZ + i] = 0.0
+        st[o + R_SZD + i] = 0.0
+
+
+@njit(cache=True)
+def response_advance(
+    st: Array, o: int, t_s: float, u: Array, tau_s: float, w: float, zeta: float
+) -> None:
+    """``ResponseState.advance`` on the packed response at ``st[o:]``."""
+    dt = _pmax(t_s - st[o + R_T], 0.0)
+    st[o + R_T] = t_s
+    if tau_s > 0.0:
+        k = 1.0 - math.exp(-dt / tau_s)
+        for i in range(3):
+            st[o + R_LAG + i] += k * (u[i] - st[o + R_LAG + i])
+    else:
+        for i in range(3):
+            st[o + R_LAG + i] = u[i]
+    n = max(1, math.ceil(dt * w * 20.0))
+    h = dt / n
+    ww = w * w
+    cz = 2.0 * zeta * w
+    for _ in range(n):
+        for i in range(3):
+            lag = st[o + R_LAG + i]
+            pos = st[o + R_POS + i]
+            vel = st[o + R_VEL + i]
+            sw = st[o + R_SW + i]
+            swd = st[o + R_SWD + i]
+            sz = st[o + R_SZ + i]
+            szd = st[o + R_SZD + i]
+            e = lag - pos
+            acc = ww * e - cz * vel
+            aw = 2.0 * w * e - ww * sw - 2.0 * zeta * vel - cz * swd
+            az = -ww * sz - 2.0 * w * vel - cz * szd
+            vel += h * acc
+            pos += h * vel
+            swd += h * aw
+            sw += h * swd
+            szd += h * az
+            sz += h * szd
+            st[o + R_POS + i] = pos
+            st[o + R_VEL + i] = vel
+            st[o + R_SW + i] = sw
+            st[o + R_SWD + i] = swd
+            st[o + R_SZ + i] = sz
+            st[o + R_SZD + i] = szd
+
+
+@njit((_WVEC, _B, F8, VECTOR, F8, F8, F8, _B, F8, F8, F8), cache=True)
+def predicted_identified(
+    st: Array,
+    init: bool,
+    t_s: float,
+    u: Array,
+    tau_s: float,
+    w_id: float,
+    z_id: float,
+    trusted: bool,
+    w_nom: float,
+    z_nom: float,
+    blend_s: float,
+) -> Array:
+    """One cycle of ``TipEstimator._predicted_identified`` on the packed state ``st``
+    (``P_LEN``): advance the identified response (ω, ζ = ``w_id``, ``z_id``), move the
+    model in use toward the identified one (``trusted``) or the nominal one (``w_nom``,
+    ``z_nom``) over ``blend_s``, advance its response, and return the history row (24:
+    lag, x, ẋ, S_ω, S_ζ, the lag's rate; the model in use's position and rate). ``init``:
+    start both responses at ``u`` instead."""
+    if init:
+        response_init(st, P_RESP, t_s, u)
+        response_init(st, P_CTL, t_s, u)
+    else:
+        dt = _pmax(t_s - st[P_CTL + R_T], 0.0)
+        response_advance(st, P_RESP, t_s, u, tau_s, w_id, z_id)
+        if trusted:
+            w_to, z_to = w_id, z_id
+        else:
+            w_to, z_to = w_nom, z_nom
+        a = 1.0 - math.exp(-dt / blend_s) if blend_s > 0.0 else 1.0
+        st[P_W] += a * (w_to - st[P_W])
+        st[P_Z] += a * (z_to - st[P_Z])
+        response_advance(st, P_CTL, t_s, u, tau_s, st[P_W], st[P_Z])
+    row = np.empty(24)
+    for i in range(3):
+        row[i] = st[P_RESP + R_LAG + i]
+        row[3 + i] = st[P_RESP + R_POS + i]
+        row[6 + i] = st[P_RESP + R_VEL + i]
+        row[9 + i] = st[P_RESP + R_SW + i]
+        row[12 + i] = st[P_RESP + R_SZ + i]
+        row[15 + i] = (u[i] - st[P_RESP + R_LAG + i]) / tau_s if tau_s > 0.0 else 0.0
+        row[18 + i] = st[P_CTL + R_POS + i]
+        row[21 + i] = st[P_CTL + R_VEL + i]
+    return row
+
+
+#: The smoothing filter's state: the applied correction (3), its rate (3), the time.
+S_C, S_RATE, S_T = 0, 3, 6
+S_LEN = 7
+
+
+@njit((_WVEC, F8, VECTOR, F8), cache=True)
+def smooth_advance(sm: Array, t_s: float, c: Array, w: float) -> None:
+    """``TipEstimator._smooth`` after its first call: carry the applied correction
+    ``sm[S_C:]`` toward ``c`` through the critically damped filter of ω_s = ``w`` (rad/s)."""
+    dt = _pmax(t_s - sm[S_T], 0.0)
+    sm[S_T] = t_s
+    n = max(1, math.ceil(dt * w * 10.0))
+    h = dt / n
+    for _ in range(n):
+        for i in range(3):
+            sm[S_RATE + i] += h * (w * w * (c[i] - sm[S_C + i]) - 2.0 * w * sm[S_RATE + i])
+            sm[S_C + i] += h * sm[S_RATE + i]
+
+
+@njit((VECTOR, VECTOR, F8, _WVEC, _WVEC, _WVEC, VECTOR, F8, F8, F8, F8, VECTOR), cache=True)
+def backlash_apply(
+    motors: Array,
+    rates: Array,
+    dt_s: float,
+    direction: Array,
+    offset: Array,
+    speed: Array,
+    widths: Array,
+    rate: float,
+    accel: float,
+    band: float,
+    share: float,
+    flank_rows: Array,
+) -> Array:
+    """``BacklashCompensator.apply`` on its state (``direction``, ``offset``, ``speed``,
+    6 each, updated in place); ``accel`` NaN for no acceleration limit; ``flank_rows`` the
+    force law's 4×5 affine rows flattened (empty for the law "motion"). Returns the motor
+    setpoints with the offsets added."""
+    step = rate * dt_s
+    has_accel = not math.isnan(accel)
+    dv = accel * dt_s if has_accel else 0.0
+    has_flank = flank_rows.shape[0] > 0
+    m2, m3, m4, m5 = motors[2], motors[3], motors[4], motors[5]
+    for k in range(4):
+        i = 2 + k
+        if rates[i] > band:
+            direction[i] = 1.0
+        elif rates[i] < -band:
+            direction[i] = -1.0
+        half = 0.5 * widths[k]
+        if not has_flank:
+            target = half * direction[i]
+        else:
+            r = 5 * k
+            flank = (
+                flank_rows[r] * m2
+                + flank_rows[r + 1] * m3
+                + flank_rows[r + 2] * m4
+                + flank_rows[r + 3] * m5
+                - flank_rows[r + 4]
+            )
+            sit = _pmin(_pmax(flank, -half), half)
+            target = share * sit + (1.0 - share) * half * direction[i]
+        if not has_accel:
+            offset[i] += _pmin(_pmax(target - offset[i], -step), step)
+            continue
+        e = target - offset[i]
+        n = 0.5 * (math.sqrt(1.0 + 8.0 * abs(e) / (dv * dt_s)) - 1.0)
+        v_stop = _pmin(rate, n * dv)
+        v_want = v_stop if e > 0.0 else -v_stop
+        v_arrive = e / dt_s
+        if abs(v_arrive - speed[i]) <= dv and abs(v_arrive) <= dv:
+            offset[i] = target
+            speed[i] = 0.0
+            continue
+        v = speed[i] + _pmin(_pmax(v_want - speed[i], -dv), dv)
+        offset[i] += v * dt_s
+        speed[i] = v
+    out = np.empty(6)
+    for i in range(6):
+        out[i] = motors[i] + offset[i]
+    return out
+
+
+@njit(
+    (_WVEC, _WVEC, _IVEC, VECTOR, VECTOR, VECTOR, F8, types.int64, F8, F8, VECTOR, VECTOR,
+     _WVEC),
+    cache=True,
+)  # fmt: skip
+def following_record(
+    pred: Array,
+    vel: Array,
+    runs: NDArray[np.int64],
+    tol: Array,
+    vmaxs: Array,
+    amaxs: Array,
+    lag: float,
+    cycles: int,
+    dt_s: float,
+    decay: float,
+    sent: Array,
+    enc: Array,
+    worst: Array,
+) -> int:
+    """``MotorFollowingMonitor.record``'s per-motor loop on its state (``pred``, ``vel``,
+    ``runs``, updated in place). Returns the worst failing motor (-1: none) and writes its
+    excess and allowance into ``worst[0:2]``."""
+    j_worst = -1
+    e_worst = 0.0
+    a_worst = 0.0
+    for j in range(sent.shape[0]):
+        sj = sent[j]
+        p = pred[j]
+        v = (sj - p) * decay
+        vmax = vmaxs[j]
+        if v > vmax:
+            v = vmax
+        elif v < -vmax:
+            v = -vmax
+        dv = amaxs[j] * dt_s
+        vp = vel[j]
+        if v > vp + dv:
+            v = vp + dv
+        elif v < vp - dv:
+            v = vp - dv
+        vel[j] = v
+        p += v * dt_s
+        pred[j] = p
+        e = abs(sj - enc[j]) - abs(sj - p)
+        allowed = tol[j] + lag * abs(v)
+        if e > allowed:
+            runs[j] += 1
+            if runs[j] >= cycles and (j_worst < 0 or e > e_worst):
+                j_worst, e_worst, a_worst = j, e, allowed
+        elif runs[j]:
+            runs[j] = 0
+    worst[0] = e_worst
+    worst[1] = a_worst
+    return j_worst
