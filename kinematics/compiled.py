@@ -31,6 +31,8 @@ _COEFFS = np.zeros((5, _N))
 _COEFFS[0], _COEFFS[1], _COEFFS[2] = _CA, _CB, _CC
 _COEFFS[3, 1:], _COEFFS[4, 1:] = _CDA, _CDB
 _COEFFS.setflags(write=False)
+#: The series coefficients :func:`tip_and_jacobian_kernel` takes (read-only).
+SERIES_COEFFS = _COEFFS
 
 # Argument types of every compiled entry point of the project (qp and service use these
 # too), given explicitly: each compiles once, at import (or loads from the disk cache), and

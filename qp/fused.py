@@ -70,6 +70,7 @@ CODE_FALLBACK = 5
 CODE_BAD_SHAPE = 6
 """An input of the wrong shape: the reference build names it."""
 STATUS_OF_CODE = (Status.OK, Status.LIMITED, Status.SCALED, Status.INFEASIBLE, Status.INVALID)
+_NAME_OF_CODE = tuple(s.name for s in STATUS_OF_CODE)
 
 # Layout of the packed integer constants ``ic``.
 _MP, _MS, _MH, _M, _ACC, _ITER, _EXT0, _SRC0, _SOL0, _HARD0 = range(10)
@@ -532,6 +533,21 @@ class FusedStep:
         self._code = code
         self._inputs = (chi, xdot_ref, chi_dot_prev, dt_s, J)
         return code
+
+    def brief(self) -> tuple[FloatArray, str, tuple[str, ...], int, float] | None:
+        """The last ``step``'s answer when it was a common cycle (nothing repaired, no
+        braking: the cases ``result()`` builds from the kernel's outputs alone) as (χ̇, a
+        copy; the status name; the active rows' names; iterations; solve_us), without the
+        ``StepResult``; None for every other cycle (ask ``result()``)."""
+        code = self._code
+        st = self._state
+        if code > CODE_LIMITED or st[1 + N_DOF + _O_BRAKE]:
+            return None
+        n = int(self._ib[_H_NACT])
+        names = self._side_names
+        active = () if n == 0 else tuple([names[c] for c in self._act[:n].tolist()])
+        it = int(st[1 + N_DOF + _O_IT])
+        return self.chi_dot.copy(), _NAME_OF_CODE[code], active, it, self._ns * 1e-3
 
     def result(self) -> StepResult:
         """The last ``step``'s ``StepResult``, as ``solve`` would give it for the same

@@ -21,6 +21,7 @@ import qp
 from kinematics import LinearRows, ManipulatorParams
 from qp.fixtures import PULL_WEIGHT, FixtureSet, clip_scale
 from qp.fused import FusedStep
+from service.control.kernels import qp_law_xdot
 
 Array = NDArray[np.float64]
 
@@ -346,10 +347,11 @@ class QPController:
     def reset(self, chi: Array) -> None:
         return None
 
-    def step(self, inp: ControlInput) -> ControlOutput:
+    def xdot_reference(self, inp: ControlInput) -> Array:
+        """The law's task velocity ẋ_ref (mm/s; :class:`QPLawParams`) in plain Python: the
+        readable reference of the compiled ``kernels.qp_law_xdot`` that :meth:`step` runs
+        (tests hold the two to the bit)."""
         law = self.law
-        # Plain floats on the 3-vectors (the same operations, in the same order, as on
-        # arrays): numpy's per-call overhead would be most of this arithmetic's cost.
         p_ref = inp.p_d_mm.tolist()
         v_ref = inp.v_d_mm_s.tolist()
         p_fb = inp.p_fb_mm.tolist()
@@ -363,7 +365,23 @@ class QPController:
         if n > law.max_correction_mm_s:
             f = law.max_correction_mm_s / n
             fb = [x * f for x in fb]
-        xdot_ref = np.array([v_ref[i] + fb[i] for i in range(3)])
+        return np.array([v_ref[i] + fb[i] for i in range(3)])
+
+    def _xdot_ref(self, inp: ControlInput) -> Array:
+        law = self.law
+        a_d = inp.a_d_mm_s2
+        lead_on = a_d is not None and bool(law.lead_s or law.lead2_s2)
+        try:
+            out: Array = qp_law_xdot(
+                inp.p_d_mm, inp.v_d_mm_s, inp.p_fb_mm if a_d is None else a_d, inp.p_fb_mm,
+                lead_on, law.lead_s, law.lead2_s2, law.gain_1_s, law.max_correction_mm_s,
+            )  # fmt: skip
+        except (TypeError, ValueError):  # not float64 3-vectors: the reference converts
+            return self.xdot_reference(inp)
+        return out
+
+    def step(self, inp: ControlInput) -> ControlOutput:
+        xdot_ref = self._xdot_ref(inp)
         limits = self._step_limits(inp.position, inp.velocity)
         if self._fused_on and self._fixtures is None:
             fs = self._fused
@@ -372,6 +390,11 @@ class QPController:
             # One compiled call (the FK inside it unless the loop has J already); the
             # governor's verdict comes back with it, so the loop need not check again.
             fs.step(inp.chi, xdot_ref, inp.chi_dot_prev, inp.dt_s, inp.jacobian_chi)
+            b = fs.brief()
+            if b is not None:
+                # The common cycle: the answer without building its StepResult.
+                x, status, active, it, us = b
+                return ControlOutput(x, xdot_ref, status, active, it, 0.0, us, "", fs.governed)
             r = fs.result()
             return ControlOutput(
                 r.chi_dot, xdot_ref, r.status.name, r.active, r.iterations, 0.0, r.solve_us,

@@ -203,9 +203,9 @@ class TipEstimator:
     def predicted(self, t_s: float, p_model_mm: Array) -> Array:
         """Advance the expected tip response to the model input up to ``t_s``."""
         u = np.asarray(p_model_mm, dtype=float)
-        uu = u.tolist()
         if self.ident is not None:
             return self._predicted_identified(t_s, u)
+        uu = u.tolist()
         if self._lag is None or self._pos is None or self._vel is None or self._t_prev is None:
             self._lag, self._pos, self._vel = list(uu), list(uu), [0.0, 0.0, 0.0]
             self._t_prev = t_s

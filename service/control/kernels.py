@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit, types
 from numpy.typing import NDArray
 
-from kinematics.compiled import F8, VECTOR
+from kinematics.compiled import F8, MATRIX, VECTOR
 
 Array = NDArray[np.float64]
 
@@ -296,3 +296,71 @@ def following_record(
     worst[0] = e_worst
     worst[1] = a_worst
     return j_worst
+
+
+@njit((MATRIX, VECTOR, VECTOR, VECTOR, F8, VECTOR, VECTOR, VECTOR), cache=True)
+def step_is_clean(
+    A: Array,
+    lower: Array,
+    upper: Array,
+    chi: Array,
+    tol: float,
+    motors: Array,
+    sent: Array,
+    step_max: Array,
+) -> bool:
+    """The loop's common case after a step, in one call: every position row holds at χ
+    within ``tol`` (``compiled.rows_hold``) and every motor moves by at most ``step_max``
+    from what was sent (|m − m_sent| ≤ step_max). False sends the caller to its exact
+    count (``safety.violations`` and the speed excess), which decides as before."""
+    for r in range(A.shape[0]):
+        y = 0.0
+        for j in range(chi.shape[0]):
+            y += A[r, j] * chi[j]
+        if not (y <= upper[r] + tol and y >= lower[r] - tol):
+            return False
+    for i in range(motors.shape[0]):
+        if not abs(motors[i] - sent[i]) <= step_max[i]:
+            return False
+    return True
+
+
+@njit((VECTOR, VECTOR, VECTOR, VECTOR, _B, F8, F8, F8, F8), cache=True)
+def qp_law_xdot(
+    p_d: Array,
+    v_d: Array,
+    a_d: Array,
+    p_fb: Array,
+    lead_on: bool,
+    lead_s: float,
+    lead2_s2: float,
+    gain_1_s: float,
+    max_correction_mm_s: float,
+) -> Array:
+    """The QP law's task velocity (``QPController.step``, its reference in
+    ``QPController.xdot_reference``): with ``lead_on``, p_ref = p_d + T1 ṗ_d + T2 p̈_d and
+    v_ref = ṗ_d + T1 p̈_d (else p_d, ṗ_d); ẋ_ref = v_ref + K (p_ref − p̂), the feedback term
+    capped at ``max_correction_mm_s`` in norm (mm/s). ValueError unless all are 3-vectors."""
+    if not (p_d.shape[0] == 3 and v_d.shape[0] == 3 and a_d.shape[0] == 3 and p_fb.shape[0] == 3):
+        raise ValueError("qp_law_xdot takes 3-vectors")
+    p_ref = np.empty(3)
+    v_ref = np.empty(3)
+    for i in range(3):
+        if lead_on:
+            p_ref[i] = p_d[i] + lead_s * v_d[i] + lead2_s2 * a_d[i]
+            v_ref[i] = v_d[i] + lead_s * a_d[i]
+        else:
+            p_ref[i] = p_d[i]
+            v_ref[i] = v_d[i]
+    fb = np.empty(3)
+    for i in range(3):
+        fb[i] = gain_1_s * (p_ref[i] - p_fb[i])
+    n = math.sqrt(fb[0] * fb[0] + fb[1] * fb[1] + fb[2] * fb[2])
+    if n > max_correction_mm_s:
+        f = max_correction_mm_s / n
+        for i in range(3):
+            fb[i] = fb[i] * f
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = v_ref[i] + fb[i]
+    return out

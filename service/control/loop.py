@@ -32,11 +32,13 @@ from numpy.typing import NDArray
 import kinematics
 from drivers.interfaces import ActuatorLink, Clock, MotorState, Tracker, TrackerSample
 from kinematics import LinearRows, ManipulatorParams
+from kinematics.compiled import SERIES_COEFFS, tip_and_jacobian_kernel
 from qp.fixtures import FixtureSet
 from service.control.compensation import BacklashCompensationParams, BacklashCompensator
 from service.control.controllers import ControlInput, Controller, ControlOutput
 from service.control.estimator import EstimatorParams, TipEstimator
 from service.control.identification import lead_terms
+from service.control.kernels import step_is_clean
 from service.control.safety import (
     LATE_FRAMES_TO_ESCALATE,
     Governed,
@@ -167,6 +169,10 @@ class LoopParams:
             raise ValueError(f"controller.loop must be 'open' or 'closed', got {self.feedback!r}")
 
 
+#: The kinds of violation counted per run (``LoopStats.violations``' keys).
+VIOLATION_KINDS = ("phi", "d", "bend", "stroke", "speed")
+
+
 @dataclass
 class LoopStats:
     """Counters over the run."""
@@ -222,6 +228,11 @@ class ServoLoop:
         self.estimator = TipEstimator(estimator)
         self.compensator = BacklashCompensator(backlash)
         self.position_rows = position_rows or kinematics.limit_rows(params, n_sides)
+        # The position rows as float64 for the compiled check of each step, and whose they
+        # are (rebuilt when the loop's rows are replaced).
+        self._check_rows: tuple[LinearRows | None, Array, Array, Array] = (
+            None, np.zeros((0, 6)), np.zeros(0), np.zeros(0)
+        )  # fmt: skip
         # Motors m = G M χ: G is the (linear) actuation compensation of a calibrated
         # controller (identity without one); the speed rows act on the commanded motors.
         G = np.eye(6) if actuation_gain is None else np.asarray(actuation_gain, dtype=float)
@@ -611,7 +622,13 @@ class ServoLoop:
             self._following_t_s = None
 
         # 3. estimate (the Jacobian at the same χ comes with the tip, for the controller)
-        p_model, J = kinematics.tip_and_position_jacobian_chi(self.params, self.chi)
+        # The compiled FK without the checks of kinematics.tip_and_position_jacobian_chi: χ
+        # is the loop's own float64 (6,) (a non-finite one would show as a non-finite p_fb
+        # below and hold).
+        prm = self.params
+        p_model, J = tip_and_jacobian_kernel(
+            prm.L1_mm, prm.Ln_mm, prm.L2_mm, prm.Lg_mm, self.chi, True, SERIES_COEFFS
+        )
         self.estimator.record_model(t, p_model)
         closed = self.loop.feedback == "closed"
         p_fb = self.feedback_tip(p_model)
@@ -721,17 +738,36 @@ class ServoLoop:
             self.stats.rejected_inputs["motors"] += 1
             self.chi = chi_prev
             motors = self.motors_sent
-        v = violations(chi_prev, self.chi, self.position_rows)
-        # Speed is judged on what is sent (compensation included), against the full limits;
-        # first the common case, clearly inside (one comparison), then the exact count.
-        step_abs = np.abs(motors - self.motors_sent)
-        if (step_abs <= self._speed_check).all():
-            v["speed"] = 0
+        # Speed is judged on what is sent (compensation included), against the full limits.
+        # First the common case in one compiled call: every position row holds at χ and
+        # every motor's step is clearly inside its speed; else the exact counts.
+        if self._check_rows[0] is not self.position_rows:
+            pr = self.position_rows
+            f8 = np.float64
+            self._check_rows = (
+                pr,
+                np.asarray(pr.A, f8),
+                np.asarray(pr.lower, f8),
+                np.asarray(pr.upper, f8),
+            )
+        _, A_pos, lo_pos, hi_pos = self._check_rows
+        counts = self.stats.violations
+        if step_is_clean(
+            A_pos, lo_pos, hi_pos, self.chi, 1e-9, motors, self.motors_sent, self._speed_check
+        ):
+            if len(counts) < len(VIOLATION_KINDS):
+                for kind in VIOLATION_KINDS:
+                    counts[kind] += 0
         else:
-            excess = step_abs / dt - self._motor_speed_max
-            v["speed"] = int(np.count_nonzero(excess > 1e-6 * (1.0 + self._motor_speed_max)))
-        for kind, n in v.items():
-            self.stats.violations[kind] += n
+            v = violations(chi_prev, self.chi, self.position_rows)
+            step_abs = np.abs(motors - self.motors_sent)
+            if (step_abs <= self._speed_check).all():
+                v["speed"] = 0
+            else:
+                excess = step_abs / dt - self._motor_speed_max
+                v["speed"] = int(np.count_nonzero(excess > 1e-6 * (1.0 + self._motor_speed_max)))
+            for kind, n in v.items():
+                counts[kind] += n
         if self.state.state is not OperatingState.FAULT:
             try:
                 self.link.send_setpoints(motors, t)

@@ -83,6 +83,14 @@ def _check_one(
     assert np.array_equal(one.tip, tip)
     assert np.array_equal(one.jacobian, J)
     res = one.result()
+    brief = one.brief()  # the controller's common-cycle answer: result() without its object
+    if brief is None:
+        assert code > CODE_LIMITED or "brake" in res.reason
+    else:
+        x, status, active, it, _ = brief
+        assert code <= CODE_LIMITED and res.reason == "" and res.violated == ()
+        assert (status, active, it) == (res.status.name, res.active, res.iterations)
+        assert np.array_equal(x, res.chi_dot) and x is not one.chi_dot
     ref = split.solve(J, xdot, chi, prev, DT_S)
     assert res[1:5] == ref[1:5], (res, ref)
     assert res.reason == ref.reason

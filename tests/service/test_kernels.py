@@ -208,3 +208,39 @@ def test_the_following_kernel_gives_the_references_verdicts_and_state() -> None:
         assert _bits(fast._vel) == _bits(slow._vel)
         assert fast._runs.tolist() == slow._runs.tolist()
     assert verdicts > 10  # the run-aways were caught, by both
+
+
+@pytest.mark.parametrize("lead", [(0.0, 0.0), (0.03, 0.002), (0.0, 0.004)])
+def test_the_law_kernel_gives_the_references_task_velocity(lead: tuple[float, float]) -> None:
+    import dataclasses
+
+    import kinematics
+    from service.config import build
+    from service.control.controllers import ControlInput, QPController
+
+    P = kinematics.ManipulatorParams()
+    D = build.default_parameters()
+    law = dataclasses.replace(D.qp_law, lead_s=lead[0], lead2_s2=lead[1])
+    ctrl = QPController(P, law, D.weights)
+    rows, speed = kinematics.limit_rows(P), kinematics.motor_speed_rows(P)
+    rng = np.random.default_rng(6)
+    big = small = 0
+    for k in range(2000):
+        p_d, v_d, p_fb = rng.normal(0, 50, 3), rng.normal(0, 20, 3), rng.normal(0, 50, 3)
+        # Errors from 1e-4 mm to tens of mm: the correction's cap on and off.
+        p_fb = p_d + (p_fb - p_d) * 10.0 ** rng.uniform(-5, 0)
+        a_d = None if k % 5 == 0 else rng.normal(0, 300, 3)
+        inp = ControlInput(0.0, 0.002, np.zeros(6), np.zeros(6), p_d, v_d, p_fb, rows, speed, a_d)
+        got = ctrl._xdot_ref(inp)
+        assert _bits(got) == _bits(ctrl.xdot_reference(inp))
+        e = law.gain_1_s * float(np.linalg.norm(p_d - p_fb))
+        big += e > 2.0 * law.max_correction_mm_s
+        small += e < 0.5 * law.max_correction_mm_s
+    assert big > 100 and small > 100  # the cap on and off
+    # Input the kernel does not take (float32, a wrong length) goes to the reference.
+    f32 = ControlInput(0.0, 0.002, np.zeros(6), np.zeros(6), p_d.astype(np.float32), v_d,
+                       p_fb, rows, speed, None)  # fmt: skip
+    assert _bits(ctrl._xdot_ref(f32)) == _bits(ctrl.xdot_reference(f32))
+    short = ControlInput(0.0, 0.002, np.zeros(6), np.zeros(6), p_d[:2], v_d, p_fb, rows, speed)
+    with pytest.raises(IndexError):
+        ctrl._xdot_ref(short)
