@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from service.control.kernels import ekf_correct, ekf_predict
+
 Array = NDArray[np.float64]
 
 #: Bounds of the identified parameters (outside them the model is not believed).
@@ -246,11 +248,8 @@ class TipIdentifier:
         rate, the sensitivities and the lagged command's rate at ``t_s − δ``."""
         p = self.params
         dt = 0.0 if self._t_last is None else max(t_s - self._t_last, 0.0)
-        # Predict: the offsets drift at their rate.
-        F = np.eye(N_THETA)
-        F[3:6, 6:9] = np.eye(3) * dt
-        self.theta = F @ self.theta
-        self.P = F @ self.P @ F.T
+        # Predict: the offsets drift at their rate (compiled: kernels.ekf_predict).
+        self.theta, self.P = ekf_predict(self.theta, self.P, dt)
         r = np.asarray(y_mm, dtype=float) - x_mm - self.theta[3:6]
         rate = np.asarray(lag_rate_mm_s, dtype=float)
         acc = None if self._rate_prev is None or dt <= 0.0 else (rate - self._rate_prev) / dt
@@ -272,41 +271,30 @@ class TipIdentifier:
         excite = 0.0 if acc is None else float(np.linalg.norm(acc)) / self.omega0**2
         excited = excite > p.excite_fraction * p.noise_mm
         w = self.theta[0]
-        H = np.zeros((3, N_THETA))
-        H[:, 3:6] = np.eye(3)
-        q = np.zeros(N_THETA)
-        q[3:6] = p.q_offset_mm**2
-        q[6:9] = p.q_offset_rate_mm_s**2
         if excited:
-            H[:, 0] = s_w
-            H[:, 1] = s_z
-            H[:, 2] = -v_mm_s
-            q[0] = (p.q_omega_rel * w) ** 2
-            q[1] = p.q_zeta**2
-            q[2] = p.q_delay_s**2
+            q = np.array([(p.q_omega_rel * w) ** 2, p.q_zeta**2, p.q_delay_s**2,
+                          *([p.q_offset_mm**2] * 3), *([p.q_offset_rate_mm_s**2] * 3)])  # fmt: skip
             self.excited += 1
             self.excited_since_jump += 1
         else:
+            q = np.array([0.0, 0.0, 0.0, *([p.q_offset_mm**2] * 3),
+                          *([p.q_offset_rate_mm_s**2] * 3)])  # fmt: skip
             self.held += 1
-        self.P += np.diag(q)
-        R = np.eye(3) * p.noise_mm**2
-        S = H @ self.P @ H.T + R
-        K = self.P @ H.T @ np.linalg.inv(S)
-        if not excited:
-            # Held: the dynamics neither move nor take information from this frame.
-            K[:3, :] = 0.0
-        self.theta = self.theta + K @ r
-        I_KH = np.eye(N_THETA) - K @ H
-        # Joseph form: stays symmetric and positive definite with the held rows.
-        self.P = I_KH @ self.P @ I_KH.T + K @ R @ K.T
+        # The update, H = [S_ω S_ζ −ẋ I 0] (excited) or [0 0 0 I 0] with the dynamics' gain
+        # rows zeroed (held: they neither move nor take information from this frame), and
+        # P in Joseph form (symmetric and positive definite with the held rows); compiled:
+        # kernels.ekf_correct.
+        self.theta, self.P, r_post2 = ekf_correct(
+            self.theta, self.P, r, excited, np.asarray(s_w, dtype=float),
+            np.asarray(s_z, dtype=float), np.asarray(v_mm_s, dtype=float), q, p.noise_mm**2,
+        )  # fmt: skip
         self.theta[0] = min(max(self.theta[0], OMEGA_BOUNDS_RAD_S[0]), OMEGA_BOUNDS_RAD_S[1])
         self.theta[1] = min(max(self.theta[1], ZETA_BOUNDS[0]), ZETA_BOUNDS[1])
         self.theta[2] = min(max(self.theta[2], DELAY_BOUNDS_S[0]), DELAY_BOUNDS_S[1])
         # The residual after the update, per axis, weighted over residual_tau_s.
         self._t_last = t_s
         a = 1.0 - math.exp(-dt / p.residual_tau_s)
-        r_post = r - H @ (K @ r)
-        self.residual_ms += a * (float(r_post @ r_post) - self.residual_ms)
+        self.residual_ms += a * (float(r_post2) - self.residual_ms)
         self.updates += 1
         self._trusted = self._trust()
 

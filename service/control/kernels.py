@@ -27,6 +27,7 @@ from kinematics.compiled import F8, MATRIX, VECTOR
 Array = NDArray[np.float64]
 
 _WVEC = types.Array(types.float64, 1, "C")
+_WMAT = types.Array(types.float64, 2, "C")
 _IVEC = types.Array(types.int64, 1, "C")
 _B = types.boolean
 
@@ -364,3 +365,53 @@ def qp_law_xdot(
     for i in range(3):
         out[i] = v_ref[i] + fb[i]
     return out
+
+
+#: The identifier's state size (θ = ω, ζ, δ, s (3), ṡ (3)).
+N_THETA = 9
+
+
+# θ, P and r are the identifier's own C-ordered arrays: the products run in BLAS.
+@njit((_WVEC, _WMAT, F8), cache=True)
+def ekf_predict(theta: Array, P: Array, dt_s: float) -> tuple[Array, Array]:
+    """The identifier's prediction (``TipIdentifier.update``): the offsets drift at their
+    rate over ``dt_s``, θ ← F θ, P ← F P Fᵀ. New arrays."""
+    F = np.eye(N_THETA)
+    F[3:6, 6:9] = np.eye(3) * dt_s
+    return F @ theta, F @ P @ F.T
+
+
+@njit((_WVEC, _WMAT, _WVEC, _B, VECTOR, VECTOR, VECTOR, VECTOR, F8), cache=True)
+def ekf_correct(
+    theta: Array,
+    P: Array,
+    r: Array,
+    excited: bool,
+    s_w: Array,
+    s_z: Array,
+    v: Array,
+    q: Array,
+    noise2: float,
+) -> tuple[Array, Array, float]:
+    """The identifier's correction (``TipIdentifier.update``): H = [S_ω S_ζ −ẋ I 0] when
+    ``excited``, else [0 0 0 I 0] with the dynamics' gain rows zeroed (held); P + diag(q),
+    the Kalman gain, θ + K r and the Joseph form of P. Returns the new θ and P and the
+    post-update residual's square norm. The inverse of S is LAPACK's ``gesv`` on the
+    identity, as numpy's ``inv`` computes it (the same bits)."""
+    H = np.zeros((3, N_THETA))
+    H[:, 3:6] = np.eye(3)
+    if excited:
+        H[:, 0] = s_w
+        H[:, 1] = s_z
+        H[:, 2] = -v
+    P = P + np.diag(q)
+    R = np.eye(3) * noise2
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.solve(S, np.eye(3))
+    if not excited:
+        K[:3, :] = 0.0
+    th = theta + K @ r
+    I_KH = np.eye(N_THETA) - K @ H
+    P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
+    r_post = r - H @ (K @ r)
+    return th, P_new, float(r_post @ r_post)

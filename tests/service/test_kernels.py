@@ -244,3 +244,61 @@ def test_the_law_kernel_gives_the_references_task_velocity(lead: tuple[float, fl
     short = ControlInput(0.0, 0.002, np.zeros(6), np.zeros(6), p_d[:2], v_d, p_fb, rows, speed)
     with pytest.raises(IndexError):
         ctrl._xdot_ref(short)
+
+
+def _numpy_update(
+    theta: np.ndarray,
+    P: np.ndarray,
+    dt: float,
+    r: np.ndarray,
+    excited: bool,
+    s_w: np.ndarray,
+    s_z: np.ndarray,
+    v: np.ndarray,
+    q: np.ndarray,
+    noise2: float,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    # The identifier's former NumPy update (prediction, then correction).
+    n = theta.shape[0]
+    F = np.eye(n)
+    F[3:6, 6:9] = np.eye(3) * dt
+    theta = F @ theta
+    P = F @ P @ F.T
+    H = np.zeros((3, n))
+    H[:, 3:6] = np.eye(3)
+    if excited:
+        H[:, 0], H[:, 1], H[:, 2] = s_w, s_z, -v
+    P = P + np.diag(q)
+    R = np.eye(3) * noise2
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    if not excited:
+        K[:3, :] = 0.0
+    theta = theta + K @ r
+    I_KH = np.eye(n) - K @ H
+    P = I_KH @ P @ I_KH.T + K @ R @ K.T
+    r_post = r - H @ (K @ r)
+    return theta, P, float(r_post @ r_post)
+
+
+def test_the_identifier_kernels_give_the_numpy_update() -> None:
+    """To rounding: the products are BLAS's in both (and S⁻¹ LAPACK's gesv on the
+    identity, as numpy's inv), which on this project's machine gives the same bits (the
+    paper's runs are bitwise unchanged); another BLAS build may round differently."""
+    rng = np.random.default_rng(7)
+    for k in range(500):
+        A = rng.normal(size=(9, 9))
+        P = A @ A.T + np.eye(9)
+        theta = rng.normal(size=9)
+        r, s_w, s_z, v = (rng.normal(size=3) for _ in range(4))
+        excited = k % 3 != 0
+        q = np.abs(rng.normal(size=9)) * 1e-3
+        if not excited:
+            q[:3] = 0.0
+        want = _numpy_update(theta, P, 0.0167, r, excited, s_w, s_z, v, q, 0.05**2)
+        th1, P1 = kernels.ekf_predict(theta, P, 0.0167)
+        got = kernels.ekf_correct(th1, P1, r + 0.0, excited, s_w, s_z, v, q, 0.05**2)
+        for g, w in zip(got, want, strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-15)
+        if not excited:
+            assert np.array_equal(got[0][:3], th1[:3])  # held: ω, ζ, δ do not move
