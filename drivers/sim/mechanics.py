@@ -112,7 +112,7 @@ _NEXT1 = np.array([1, 2, 0])
 _NEXT2 = np.array([2, 0, 1])
 
 
-def _cross(u: Array, v: Array) -> Array:
+def cross3(u: Array, v: Array) -> Array:
     """u × v over the last axis (broadcast over the leading ones)."""
     u1, u2 = u.take(_NEXT1, axis=-1), u.take(_NEXT2, axis=-1)
     v1, v2 = v.take(_NEXT1, axis=-1), v.take(_NEXT2, axis=-1)
@@ -338,8 +338,8 @@ class ElasticChain:
         FE, FP = F[..., 0, :], F[..., 1, :]
         Ftot = FE + FP
         Fsum = np.add.accumulate(Ftot[:, ::-1], axis=1)[:, ::-1]
-        Q = np.add.accumulate((_cross(fw.P, FP) + _cross(fw.E, FE))[:, ::-1], axis=1)[:, ::-1]
-        tau = Q - _cross(fw.E, Fsum)
+        Q = np.add.accumulate((cross3(fw.P, FP) + cross3(fw.E, FE))[:, ::-1], axis=1)[:, ::-1]
+        tau = Q - cross3(fw.E, Fsum)
         f_loc = _matvec_t(fw.R0, Fsum)
         t_jr = _matvec_t(fw.Jr, _matvec_t(fw.R1, tau))
         g = (f_loc[..., None, :] @ fw.dp)[..., 0, :]

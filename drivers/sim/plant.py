@@ -35,6 +35,7 @@ from drivers.sim.mechanics import (
     Forward,
     StaticsNotConverged,
     StaticsResult,
+    cross3,
 )
 from drivers.sim.params import PlantParams
 from drivers.sim.transmission import Transmission
@@ -223,7 +224,27 @@ def stem_section(plant: PlantParams) -> tuple[float, float]:
 
 
 def _rotation(rotvec: Array) -> Array:
-    return np.asarray(Rotation.from_rotvec(rotvec).as_matrix(), dtype=float)
+    """The rotation matrix of a rotation vector (rad), through the unit quaternion q =
+    (sin(θ/2)/θ · v, cos(θ/2)) (a Taylor series of the scale below θ = 1e-3), in plain
+    floats: scipy's ``Rotation.from_rotvec(v).as_matrix()`` arithmetic, operation for
+    operation (on this project's scipy, the same bits), at a sixth of its cost."""
+    v0, v1, v2 = (float(c) for c in rotvec)
+    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle <= 1e-3:
+        a2 = angle * angle
+        scale = 0.5 - a2 / 48 + a2 * a2 / 3840
+    else:
+        scale = math.sin(angle / 2) / angle
+    x, y, z, w = scale * v0, scale * v1, scale * v2, math.cos(angle / 2)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.array(
+        [
+            [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+            [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+            [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2],
+        ]
+    )
 
 
 def _rot_z(phi: float) -> Array:
@@ -517,13 +538,13 @@ class Plant:
                 x_mid = E[kmid - 1]
                 axis = R1[kmid - 1][:, 2]
                 far = idx >= kmid
-                moment = float(axis @ np.cross(pts[far] - x_mid, f[far]).sum(axis=0))
+                moment = float(axis @ cross3(pts[far] - x_mid, f[far]).sum(axis=0))
                 out.append((kmid, x_mid.copy(), _rotation(axis * (moment / kt)), zero))
         if p.stem_bending:
             L = self.nominal.stem_length_mm
             EI, GJ = self.stem_EI_Nmm2, self.stem_GJ_Nmm2
             Ft = f.sum(axis=0)
-            M = np.cross(pts, f).sum(axis=0)
+            M = cross3(pts, f).sum(axis=0)
             u = np.array(
                 [
                     Ft[0] * L**3 / (3 * EI) + M[1] * L**2 / (2 * EI),

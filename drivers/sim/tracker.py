@@ -158,7 +158,11 @@ class SimTracker:
                 # The marker appears turned by δθ: a point p_m it reports moves by δθ × p_m
                 # (first order; δθ ~ 1 mrad).
                 d_theta = self._rot_rng.normal(scale=p.marker_rotation_noise_rad, size=3)
-                pos = pos + np.cross(d_theta, pos)
+                # δθ × p in plain floats (np.cross's products and differences, its cost
+                # mostly call overhead on one 3-vector).
+                d0, d1, d2 = d_theta.tolist()
+                p0, p1, p2 = pos.tolist()
+                pos = pos + np.array([d1 * p2 - d2 * p1, d2 * p0 - d0 * p2, d0 * p1 - d1 * p0])
             if ev[1] < self.outlier_rate:
                 d = self._event_rng.normal(size=3)
                 d /= np.linalg.norm(d)

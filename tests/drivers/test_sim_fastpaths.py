@@ -243,3 +243,22 @@ def test_setpoint_fault_rule_is_the_sum_test(values: list[float], faults: bool) 
     assert state.last_command_seq == (-1 if faults else 0)
     if not faults:
         assert robot.plant.transmission.setpoint.tolist() == values
+
+
+def test_the_plants_rotation_is_scipys_from_rotvec() -> None:
+    """The plant's plain-float rotation matrix against scipy's (the arithmetic it follows),
+    from 1e-12 rad, through the Taylor series' switch at 1e-3 rad, to 3 rad."""
+    from scipy.spatial.transform import Rotation
+
+    from drivers.sim.plant import _rotation
+
+    rng = np.random.default_rng(8)
+    for k in range(3000):
+        v = rng.normal(size=3)
+        v *= 10.0 ** rng.uniform(-12.0, 0.5) / np.linalg.norm(v)
+        if k % 50 == 0:
+            v *= 1e-3 / np.linalg.norm(v)  # at the switch
+        R = _rotation(v)
+        np.testing.assert_allclose(R, Rotation.from_rotvec(v).as_matrix(), rtol=0, atol=4e-16)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), rtol=0, atol=2e-15)
+    assert np.array_equal(_rotation(np.zeros(3)), np.eye(3))
