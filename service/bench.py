@@ -27,7 +27,7 @@ import kinematics
 import qp
 from kinematics.forward import tip_and_position_jacobian_chi
 from qp.fixtures import PULL_WEIGHT, Fixture, FixtureSet, clip_scale
-from qp.fused import CODE_OK, FusedStep
+from qp.fused import FusedStep
 
 FloatArray = NDArray[np.float64]
 
@@ -270,7 +270,8 @@ def run_qp_bench(
     FK in its own call, then build, dual active set and check as one compiled call, then
     the NumPy motor map), ``fused`` (``FusedStep.step``, the default controller's path:
     FK and ∂p/∂χ, build, dual active set, check, χ + χ̇ dt, its motors and the governor's
-    verdict as one compiled call, and the ``StepResult`` only on a cycle that is not OK;
+    verdict as one compiled call, then its answer as the controller takes it (``brief()``;
+    the ``StepResult`` only on a cycle repaired, braking or invalid);
     both warm-started across the states of a case), and ``fk+map`` (the FK and the motor
     map alone, what every method's time includes besides its own work). JSON of
     ``contiq bench qp --json``: {"cycles", "default", "cases": {"0": {"n", "methods":
@@ -316,9 +317,11 @@ def run_qp_bench(
     one_step = FusedStep(limits, weights, params=params)
 
     def fused(st: StepState) -> None:
-        # The whole step, FK and motor map included, in one call; the StepResult only
-        # where the loop needs one (a row active or anything but OK: names, reasons).
-        if one_step.step(st.chi, st.xdot_ref_mm_s, st.chi_dot_prev, CYCLE_S) != CODE_OK:
+        # The whole step, FK and motor map included, in one call, and its answer as the
+        # controller takes it: brief() (χ̇, status, the active rows' names), the StepResult
+        # only where that is not enough (repaired, braking, invalid: reasons).
+        one_step.step(st.chi, st.xdot_ref_mm_s, st.chi_dot_prev, CYCLE_S)
+        if one_step.brief() is None:
             one_step.result()
 
     zero6 = np.zeros(6)

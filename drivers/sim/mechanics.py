@@ -47,6 +47,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, types
 from numpy.typing import NDArray
 
 Array = NDArray[np.float64]
@@ -105,6 +106,100 @@ def _arc_functions_scalar(s: float) -> tuple[float, float, float, float, float]:
         (t * ct - st) / (2.0 * t * s),
         (t * st - 2.0 * omc) / (2.0 * s * s),
     )
+
+
+_ARR2 = types.Array(types.float64, 2, "A", readonly=True)
+_ARR1 = types.Array(types.float64, 1, "A", readonly=True)
+
+
+@njit(cache=True)
+def _arc_functions_nb(s: float) -> tuple[float, float, float, float, float]:
+    # _arc_functions_scalar, compiled (the same operations in the same order).
+    if s < _SMALL_S:
+        return (
+            1.0 - s / 6.0 + s * s / 120.0,
+            0.5 - s / 24.0 + s * s / 720.0,
+            1.0 / 6.0 - s / 120.0 + s * s / 5040.0,
+            -1.0 / 6.0 + s / 60.0 - s * s / 1680.0,
+            -1.0 / 24.0 + s / 360.0 - s * s / 13440.0,
+        )
+    t = math.sqrt(s)
+    st, ct, sh = math.sin(t), math.cos(t), math.sin(0.5 * t)
+    omc = 2.0 * sh * sh
+    return (
+        st / t,
+        omc / s,
+        (t - st) / (t * s),
+        (t * ct - st) / (2.0 * t * s),
+        (t * st - 2.0 * omc) / (2.0 * s * s),
+    )
+
+
+@njit((_ARR2, _ARR1, _ARR1), cache=True)
+def forward_one(
+    w: Array, ell: Array, gap: Array
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """:meth:`ElasticChain.forward` for one shape ``w`` (n, 2), compiled: R0, R1, E, P,
+    dp, Jr without the batch axis. The per-arc arithmetic is :meth:`ElasticChain._local_one`'s
+    and every 3×3 product is BLAS's, as NumPy's (the same bits: tests compare)."""
+    n = w.shape[0]
+    R = np.empty((n, 3, 3))
+    Jr = np.empty((n, 3, 3))
+    p = np.empty((n, 3))
+    dp = np.empty((n, 3, 2))
+    for k in range(n):
+        wx = w[k, 0]
+        wy = w[k, 1]
+        el = ell[k]
+        s = wx * wx + wy * wy
+        a, b, c, da, db = _arc_functions_nb(s)
+        ax, ay, bxy, cxy = a * wx, a * wy, b * wx * wy, c * wx * wy
+        R[k, 0, 0] = 1.0 - b * wx * wx
+        R[k, 0, 1] = bxy
+        R[k, 0, 2] = ax
+        R[k, 1, 0] = bxy
+        R[k, 1, 1] = 1.0 - b * wy * wy
+        R[k, 1, 2] = -ay
+        R[k, 2, 0] = -ax
+        R[k, 2, 1] = ay
+        R[k, 2, 2] = 1.0 - b * s
+        Jr[k, 0, 0] = 1.0 - c * wx * wx
+        Jr[k, 0, 1] = cxy
+        Jr[k, 0, 2] = -b * wx
+        Jr[k, 1, 0] = cxy
+        Jr[k, 1, 1] = 1.0 - c * wy * wy
+        Jr[k, 1, 2] = b * wy
+        Jr[k, 2, 0] = b * wx
+        Jr[k, 2, 1] = -b * wy
+        Jr[k, 2, 2] = 1.0 - c * s
+        lb = el * b
+        p[k, 0] = lb * wx
+        p[k, 1] = -lb * wy
+        p[k, 2] = el * a
+        l2db = 2.0 * el * db
+        dp[k, 0, 0] = lb + l2db * wx * wx
+        dp[k, 0, 1] = l2db * wx * wy
+        dp[k, 1, 0] = -l2db * wx * wy
+        dp[k, 1, 1] = -lb - l2db * wy * wy
+        dp[k, 2, 0] = 2.0 * el * da * wx
+        dp[k, 2, 1] = 2.0 * el * da * wy
+    R0 = np.empty((n, 3, 3))
+    R1 = np.empty((n, 3, 3))
+    E = np.empty((n, 3))
+    P = np.empty((n, 3))
+    cur = np.eye(3)
+    acc = np.zeros(3)
+    for k in range(n):
+        R0[k] = cur
+        cur = cur @ R[k]
+        R1[k] = cur
+        rp = R0[k] @ p[k]
+        for i in range(3):
+            step = rp[i] + gap[k] * R1[k, i, 2]
+            acc[i] = step if k == 0 else acc[i] + step
+            P[k, i] = acc[i]
+            E[k, i] = acc[i] - step + rp[i]
+    return R0, R1, E, P, dp, Jr
 
 
 # u × v componentwise: (u × v)_i = u_{i+1} v_{i+2} - u_{i+2} v_{i+1} (indices mod 3).
@@ -216,28 +311,20 @@ class ElasticChain:
         frame (origin at the first sub-arc's base, z along its tangent)."""
         B, n = w.shape[0], self.n
         if B == 1:
-            R, Jr, p, dp = self._local_one(w)
-        else:
-            R, Jr, p, dp = self._local_batch(w)
-        if B == 1:
-            # The same 3×3 products as the batched loop below, without its strided views.
-            ends = []
-            cur = _EYE3
-            for Rk in R[0]:
-                cur = cur.dot(Rk)
-                ends.append(cur)
-            R1 = np.array(ends)[None]
-            R0 = np.empty((1, n, 3, 3))
-            R0[0, 0] = _EYE3
-            R0[0, 1:] = R1[0, :-1]
-        else:
-            R0 = np.empty((B, n, 3, 3))
-            R1 = np.empty((B, n, 3, 3))
-            R0[:, 0] = np.eye(3)
-            for k in range(n):
-                np.matmul(R0[:, k], R[:, k], out=R1[:, k])
-                if k + 1 < n:
-                    R0[:, k + 1] = R1[:, k]
+            # One shape (the plant's every anchor): compiled, the same bits (forward_one).
+            R0_, R1_, E_, P_, dp_, Jr_ = forward_one(
+                np.asarray(w[0], dtype=np.float64), self._ell, self._gap
+            )
+            return Forward(R0=R0_[None], R1=R1_[None], E=E_[None], P=P_[None], dp=dp_[None],
+                           Jr=Jr_[None])  # fmt: skip
+        R, Jr, p, dp = self._local_batch(w)
+        R0 = np.empty((B, n, 3, 3))
+        R1 = np.empty((B, n, 3, 3))
+        R0[:, 0] = np.eye(3)
+        for k in range(n):
+            np.matmul(R0[:, k], R[:, k], out=R1[:, k])
+            if k + 1 < n:
+                R0[:, k + 1] = R1[:, k]
         rp = _matvec(R0, p)
         step = rp + self._gap[:, None] * R1[..., :, 2]
         # np.add.accumulate is np.cumsum without its Python-level wrapper.

@@ -195,8 +195,9 @@ def test_tracker_acquisition_times_follow_the_phase_and_rate() -> None:
 
 @pytest.mark.parametrize("scale", [0.0, 1e-5, 1e-3, 0.1, 0.5, 2.0])
 def test_single_shape_forward_equals_the_batched_one_to_the_bit(scale: float) -> None:
-    """B = 1 takes the float path for the per-arc terms (including the series branch of
-    the arc functions below θ = 1e-3); it must give the batched results exactly."""
+    """B = 1 takes the compiled path (``mechanics.forward_one``: the per-arc terms in
+    floats, including the series branch of the arc functions below θ = 1e-3, the 3×3
+    products in BLAS); it must give the batched results exactly."""
     chain = SimulatedRobot(NOMINAL, seed=0).plant.chain
     rng = np.random.default_rng(int(scale * 1e6) + 1)
     ws = rng.normal(size=(8, chain.n, 2)) * scale
@@ -213,7 +214,7 @@ def test_single_shape_forward_equals_the_batched_one_to_the_bit(scale: float) ->
 
 
 def test_cross_product_matches_the_definition() -> None:
-    from drivers.sim.mechanics import _cross
+    from drivers.sim.mechanics import cross3 as _cross
 
     rng = np.random.default_rng(2)
     u, v = rng.normal(size=(1, 8, 3)), rng.normal(size=(5, 8, 3))
