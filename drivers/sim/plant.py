@@ -624,10 +624,12 @@ class Plant:
             Fi[1, :, :, 1] = -m_kg[..., 0] * pts[..., 0]
             Fi[2, :, :, 0] = m_kg[..., 0] * pts[..., 0]
             Fi[2, :, :, 1] = m_kg[..., 0] * pts[..., 1]
-            li = self.chain.load_gradient(
-                self.chain.forward(np.broadcast_to(we.reshape(1, self.n, 2), (3, self.n, 2))),
-                Fi,
-            ).reshape(3, -1)
+            # The forward pass of three copies of the shape is three copies of this one's
+            # (tests: the batched pass gives the single one's bits).
+            fw3 = Forward(
+                *(np.repeat(a, 3, axis=0) for a in (fw.R0, fw.R1, fw.E, fw.P, fw.dp, fw.Jr))
+            )
+            li = self.chain.load_gradient(fw3, Fi).reshape(3, -1)
             self._S_inertia = self.Hinv @ li.T
             self._F_inertia = Fi
         # A tip force's effect on the equilibrium (the pendulum's string), per N.
