@@ -77,7 +77,7 @@ class Truth:
         self._tip = plant.tip_terms(plant.w_dyn, observer=True)
         self._corr = plant._corr
         self._transforms = plant._transforms
-        self._m = list(plant.transmission._m)
+        self._m = plant.transmission._m.tolist()
         self._out = list(plant.transmission.output_list())
         self._tip_mm: Array | None = None
 

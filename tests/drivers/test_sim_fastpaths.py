@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -263,3 +264,96 @@ def test_the_plants_rotation_is_scipys_from_rotvec() -> None:
         np.testing.assert_allclose(R, Rotation.from_rotvec(v).as_matrix(), rtol=0, atol=4e-16)
         np.testing.assert_allclose(R @ R.T, np.eye(3), rtol=0, atol=2e-15)
     assert np.array_equal(_rotation(np.zeros(3)), np.eye(3))
+
+
+def _plain_step(
+    st: dict[str, Any],
+    dt: float,
+    decay: float,
+    dv: list[float],
+    mirror: dict[int, float],
+    slipped: dict[int, float],
+) -> None:
+    # The transmission's step as it was in plain Python floats (before it was compiled).
+    m, v, sp, vmax = st["m"], st["v"], st["sp"], st["vmax"]
+    for j in range(6):
+        sj = sp[j] if j not in mirror else mirror[j] - sp[j]
+        vj = (sj - m[j]) * decay
+        vj = min(max(vj, -vmax[j]), vmax[j]) if abs(vj) > vmax[j] else vj
+        if vj > v[j] + dv[j]:
+            vj = v[j] + dv[j]
+        elif vj < v[j] - dv[j]:
+            vj = v[j] - dv[j]
+        v[j] = vj
+        m[j] += vj * dt
+    out, yb = st["out"], st["yb"]
+    out[0], out[1] = m[0], m[1]
+    for j in range(4):
+        y = yb[j]
+        f = st["F"][j] - st["K"][j] * (y - st["yF"][j])
+        cap = st["f0"] + st["mu"] * st["L"][j]
+        if f > cap or f < -cap:
+            y += (f - cap if f > 0.0 else f + cap) / (st["K"][j] + st["cv"] / dt)
+        b = st["hp"][j]
+        y = min(max(y, m[j + 2] - b), m[j + 2] + b)
+        yb[j] = y
+        acc = 0.0
+        e = st["yf"][j]
+        for i, h in enumerate(st["fh"][j]):
+            if e[i] < y - h:
+                e[i] = y - h
+            elif e[i] > y + h:
+                e[i] = y + h
+            acc += e[i]
+        out[j + 2] = acc * (1.0 / len(e))
+    for j, frozen in slipped.items():
+        out[j] = frozen
+
+
+def test_the_compiled_dead_zone_step_gives_the_plain_steps_bits() -> None:
+    """The dead-zone law with guide friction and its viscous term, rod loads that change,
+    a reversed motor and a slipped slider: every output, motor and carriage to the bit."""
+    hp = [0.1, 0.125, 0.15, 0.11]
+    tr = Transmission(
+        initial=np.zeros(6), speed_max=np.full(6, 20.0), accel_max=np.full(6, 300.0),
+        tau_s=0.01, backlash_mm=np.array(hp) * 2.0, friction_band_mm=0.15, friction_elements=5,
+        backlash_model="dead_zone", guide_friction_N=0.3, guide_friction_coeff=0.05,
+        guide_viscous_N_s_mm=0.02, rod_friction_coeff=0.01,
+    )  # fmt: skip
+    st: dict[str, Any] = {
+        "m": [0.0] * 6, "v": [0.0] * 6, "sp": [0.0] * 6, "vmax": [20.0] * 6, "out": [0.0] * 6,
+        "yb": [0.0] * 4, "hp": hp, "F": [0.0] * 4, "K": [1.0] * 4, "yF": [0.0] * 4,
+        "L": [0.0] * 4, "f0": 0.3, "mu": 0.05, "cv": 0.02,
+        "yf": [[0.0] * 5 for _ in range(4)], "fh": [[0.075 * (i + 1) / 5 for i in range(5)]] * 4,
+    }  # fmt: skip
+    mirror: dict[int, float] = {}
+    slipped: dict[int, float] = {}
+    rng = np.random.default_rng(9)
+    dt = 0.002
+    decay = -math.expm1(-dt / 0.01) / dt
+    dv = [300.0 * dt] * 6
+    for k in range(3000):
+        sp = (np.sin(0.004 * k * np.arange(1, 7)) * 2.0).tolist()
+        tr.set_setpoint_list(sp)
+        st["sp"] = list(sp)
+        if k % 100 == 0:
+            F = rng.normal(0.0, 2.0, 4).tolist()
+            K = rng.uniform(2.0, 20.0, 4).tolist()
+            tr.set_slider_loads(F, K)
+            st["F"], st["K"], st["yF"] = F, K, list(st["yb"])
+        if k % 700 == 0:
+            L = rng.uniform(0.0, 30.0, 4).tolist()
+            tr.set_rod_loads(L, [40.0] * 4)
+            st["L"] = L
+            st["fh"] = [[(0.075 + 0.01 * Lj / 40.0) * (i + 1) / 5 for i in range(5)] for Lj in L]
+        if k == 1200:
+            tr.set_reversed(4)
+            mirror[4] = st["m"][4] + st["sp"][4]
+        if k == 2000:
+            tr.set_slipped(3)
+            slipped[3] = st["out"][3]
+        tr.step(dt)
+        _plain_step(st, dt, decay, dv, mirror, slipped)
+        assert tr.output_list() == st["out"]
+        assert tr.m.tolist() == st["m"] and tr.carriage.tolist() == st["yb"]
+    assert np.ptp(np.array(tr.output_list())[2:]) > 0.1
