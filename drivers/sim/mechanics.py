@@ -561,3 +561,8 @@ class ElasticChain:
             if self._gap[k] > 0.0:
                 out.append(fw.P[0, k][None])
         return np.concatenate(out, axis=0)
+
+
+# The first call's one-time set-up of the BLAS it calls (service.control.kernels._warm_blas):
+# at import, not in the middle of a real-time loop.
+forward_one(np.zeros((1, 2)), np.ones(1), np.zeros(1))

@@ -415,3 +415,16 @@ def ekf_correct(
     P_new = I_KH @ P @ I_KH.T + K @ R @ K.T
     r_post = r - H @ (K @ r)
     return th, P_new, float(r_post @ r_post)
+
+
+def _warm_blas() -> None:
+    # The first call of these kernels in a process does a one-time set-up of the BLAS and
+    # LAPACK they call (scipy's, through numba): measured 15 ms in the real-time loop
+    # process (SCHED_FIFO, locked memory) against 0.7 ms in a plain one, and the board's
+    # watchdog is three periods. Done here, at import, before any loop runs.
+    theta, P = ekf_predict(np.zeros(N_THETA), np.eye(N_THETA), 0.01)
+    z = np.zeros(3)
+    ekf_correct(theta, P, z, True, z, z, z, np.zeros(N_THETA), 1.0)
+
+
+_warm_blas()
