@@ -59,3 +59,38 @@ def test_kernels_compile_once_for_every_array_kind() -> None:
         violations(c, c + g.chi_dot * 0.002, rows)
     for k in KERNELS:
         assert len(k.signatures) == 1, (k.__name__, k.signatures)
+
+
+def test_the_cycles_kernels_have_their_one_signature_after_a_closed_loop_run() -> None:
+    """The estimator's, compensation's, monitors', law's and simulator's kernels (explicit
+    signatures: a call that does not match raises instead of compiling) after a closed loop
+    on the simulator with frames, identification, the force law and the motor-following
+    monitor: still one signature each, so nothing compiled during the run."""
+    from drivers.sim import mechanics, transmission
+    from service.config.load import load_scenario
+    from service.control import kernels
+
+    sc_ = load_scenario("scenarios/paper_closed_100g.toml", [])
+    plant = build.open_plant(sc_)
+    lp = build.build_loop(sc_, plant, None).loop
+    lp.command("enable")
+    lp.start_schedule()
+    for _ in range(400):
+        lp.run_cycle()
+        lp.wait_next()
+    assert lp.estimator.ident is not None and lp.estimator.ident.updates > 0
+    for k in (
+        kernels.predicted_identified,
+        kernels.smooth_advance,
+        kernels.backlash_apply,
+        kernels.following_record,
+        kernels.step_is_clean,
+        kernels.qp_law_xdot,
+        kernels.ekf_predict,
+        kernels.ekf_correct,
+        mechanics.forward_one,
+        transmission._step_kernel,
+        transmission._settle_kernel,
+    ):
+        assert len(k.signatures) == 1, (k.__name__, k.signatures)
+        assert not k._can_compile, k.__name__  # an explicit signature: never compiles again
