@@ -123,7 +123,11 @@ def run_paper(
     pool = new_pool(workers)
     finished = False
     try:
-        futs = {pool.submit(_run_case, j): i for i, j in enumerate(jobs)}
+        # Longest first: our law's 2 ms cases take about 1.6× the paper's 20 ms ones, and
+        # started last they leave one worker idle at the end (the order of the results
+        # stays the table's).
+        order = sorted(range(len(jobs)), key=lambda i: jobs[i][0] != "qp")
+        futs = {pool.submit(_run_case, jobs[i]): i for i in order}
         for fut in as_completed(futs):
             i = futs[fut]
             results[i] = fut.result()
