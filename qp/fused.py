@@ -556,16 +556,13 @@ class FusedStep:
         assert self._inputs is not None and self.params is not None, "result() before step()"
         chi, xdot_ref, prev, dt_s, J_in = self._inputs
         code = self._code
+        brief = self.brief()
+        if brief is not None:
+            # The common cycles: nothing repaired, no braking (brief's answer, as an object).
+            x, _, active, it, us = brief
+            return StepResult(x, STATUS_OF_CODE[code], active, (), it, 0.0, us)
         x = self.chi_dot.copy()
-        st = self._state
         t0 = time.perf_counter_ns() - self._ns
-        if code <= CODE_LIMITED and not st[1 + N_DOF + _O_BRAKE]:
-            # The common cycles: nothing repaired, no braking; the active rows (if any) are
-            # named from the kernel's compact list, one lookup each.
-            it = int(st[1 + N_DOF + _O_IT])
-            names = self._side_names
-            active = tuple([names[c] for c in self._act[: self._ib[_H_NACT]].tolist()])
-            return StepResult(x, STATUS_OF_CODE[code], active, (), it, 0.0, self._ns * 1e-3)
         J: FloatArray = self.jacobian.copy()
         if code in (CODE_INVALID, CODE_BAD_SHAPE):
             x = np.zeros(N_DOF)

@@ -85,9 +85,10 @@ def arc_functions(s: Array) -> tuple[Array, Array, Array, Array, Array]:
     return a, b, c, da, db
 
 
+@njit(cache=True)
 def _arc_functions_scalar(s: float) -> tuple[float, float, float, float, float]:
-    """:func:`arc_functions` for one s in floats: the same operations in the same order,
-    so the same results to the bit."""
+    """:func:`arc_functions` for one s in floats (compiled, for :func:`forward_one`): the
+    same operations in the same order, so the same results to the bit."""
     if s < _SMALL_S:
         return (
             1.0 - s / 6.0 + s * s / 120.0,
@@ -112,29 +113,6 @@ _ARR2 = types.Array(types.float64, 2, "A", readonly=True)
 _ARR1 = types.Array(types.float64, 1, "A", readonly=True)
 
 
-@njit(cache=True)
-def _arc_functions_nb(s: float) -> tuple[float, float, float, float, float]:
-    # _arc_functions_scalar, compiled (the same operations in the same order).
-    if s < _SMALL_S:
-        return (
-            1.0 - s / 6.0 + s * s / 120.0,
-            0.5 - s / 24.0 + s * s / 720.0,
-            1.0 / 6.0 - s / 120.0 + s * s / 5040.0,
-            -1.0 / 6.0 + s / 60.0 - s * s / 1680.0,
-            -1.0 / 24.0 + s / 360.0 - s * s / 13440.0,
-        )
-    t = math.sqrt(s)
-    st, ct, sh = math.sin(t), math.cos(t), math.sin(0.5 * t)
-    omc = 2.0 * sh * sh
-    return (
-        st / t,
-        omc / s,
-        (t - st) / (t * s),
-        (t * ct - st) / (2.0 * t * s),
-        (t * st - 2.0 * omc) / (2.0 * s * s),
-    )
-
-
 @njit((_ARR2, _ARR1, _ARR1), cache=True)
 def forward_one(
     w: Array, ell: Array, gap: Array
@@ -152,7 +130,7 @@ def forward_one(
         wy = w[k, 1]
         el = ell[k]
         s = wx * wx + wy * wy
-        a, b, c, da, db = _arc_functions_nb(s)
+        a, b, c, da, db = _arc_functions_scalar(s)
         ax, ay, bxy, cxy = a * wx, a * wy, b * wx * wy, c * wx * wy
         R[k, 0, 0] = 1.0 - b * wx * wx
         R[k, 0, 1] = bxy

@@ -23,6 +23,7 @@ from numba import njit, types
 from numpy.typing import NDArray
 
 from kinematics.compiled import F8, MATRIX, VECTOR
+from service.control.compiled import rows_hold
 
 Array = NDArray[np.float64]
 
@@ -314,12 +315,8 @@ def step_is_clean(
     within ``tol`` (``compiled.rows_hold``) and every motor moves by at most ``step_max``
     from what was sent (|m − m_sent| ≤ step_max). False sends the caller to its exact
     count (``safety.violations`` and the speed excess), which decides as before."""
-    for r in range(A.shape[0]):
-        y = 0.0
-        for j in range(chi.shape[0]):
-            y += A[r, j] * chi[j]
-        if not (y <= upper[r] + tol and y >= lower[r] - tol):
-            return False
+    if not rows_hold(A, lower, upper, chi, tol):
+        return False
     for i in range(motors.shape[0]):
         if not abs(motors[i] - sent[i]) <= step_max[i]:
             return False
