@@ -25,6 +25,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit, types
 from numpy.typing import NDArray
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation
@@ -35,7 +36,6 @@ from drivers.sim.mechanics import (
     Forward,
     StaticsNotConverged,
     StaticsResult,
-    cross3,
 )
 from drivers.sim.params import PlantParams
 from drivers.sim.transmission import Transmission
@@ -223,28 +223,193 @@ def stem_section(plant: PlantParams) -> tuple[float, float]:
     return E * inertia, G * 2.0 * inertia
 
 
-def _rotation(rotvec: Array) -> Array:
-    """The rotation matrix of a rotation vector (rad), through the unit quaternion q =
-    (sin(θ/2)/θ · v, cos(θ/2)) (a Taylor series of the scale below θ = 1e-3), in plain
-    floats: scipy's ``Rotation.from_rotvec(v).as_matrix()`` arithmetic, operation for
-    operation (on this project's scipy, the same bits), at a sixth of its cost."""
-    v0, v1, v2 = (float(c) for c in rotvec)
+@njit(
+    (types.float64, types.float64, types.float64, types.Array(types.float64, 2, "C")),
+    cache=True,
+)
+def _rotation_into(v0: float, v1: float, v2: float, R: Array) -> None:
+    """The rotation matrix of the rotation vector (v0, v1, v2) (rad) into ``R`` (3, 3),
+    through the unit quaternion q = (sin(θ/2)/θ · v, cos(θ/2)) (a Taylor series of the
+    scale below θ = 1e-3), in floats: scipy's ``Rotation.from_rotvec(v).as_matrix()``
+    arithmetic, operation for operation (on this project's scipy, the same bits)."""
     angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     if angle <= 1e-3:
         a2 = angle * angle
-        scale = 0.5 - a2 / 48 + a2 * a2 / 3840
+        scale = 0.5 - a2 / 48.0 + a2 * a2 / 3840.0
     else:
-        scale = math.sin(angle / 2) / angle
-    x, y, z, w = scale * v0, scale * v1, scale * v2, math.cos(angle / 2)
+        scale = math.sin(angle / 2.0) / angle
+    x, y, z, w = scale * v0, scale * v1, scale * v2, math.cos(angle / 2.0)
     x2, y2, z2, w2 = x * x, y * y, z * z, w * w
     xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
-    return np.array(
-        [
-            [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
-            [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
-            [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2],
-        ]
-    )
+    R[0, 0] = x2 - y2 - z2 + w2
+    R[0, 1] = 2.0 * (xy - zw)
+    R[0, 2] = 2.0 * (xz + yw)
+    R[1, 0] = 2.0 * (xy + zw)
+    R[1, 1] = -x2 + y2 - z2 + w2
+    R[1, 2] = 2.0 * (yz - xw)
+    R[2, 0] = 2.0 * (xz - yw)
+    R[2, 1] = 2.0 * (yz + xw)
+    R[2, 2] = -x2 - y2 + z2 + w2
+
+
+def _rotation(rotvec: Array) -> Array:
+    """The rotation matrix (3, 3) of a rotation vector (rad): :func:`_rotation_into`."""
+    R = np.empty((3, 3))
+    _rotation_into(float(rotvec[0]), float(rotvec[1]), float(rotvec[2]), R)
+    return R
+
+
+_C2 = types.Array(types.float64, 2, "C", readonly=True)
+_C3 = types.Array(types.float64, 3, "C", readonly=True)
+_C1 = types.Array(types.float64, 1, "C", readonly=True)
+_W2 = types.Array(types.float64, 2, "C")
+_W3 = types.Array(types.float64, 3, "C")
+_STATIC_SIG = (
+    _C2, _C2, _C3, _C3, types.int64, types.float64, types.float64, types.boolean,
+    types.boolean, types.float64, types.float64, types.float64, types.float64, types.float64,
+    _W2, _W3, _W2, types.Array(types.int64, 1, "C"),
+)  # fmt: skip
+
+
+@njit(_STATIC_SIG, cache=True)
+def static_transforms_kernel(
+    E: Array,
+    P: Array,
+    R1: Array,
+    F: Array,
+    K: int,
+    kt0: float,
+    kt1: float,
+    torsion: bool,
+    stem: bool,
+    L: float,
+    L2: float,
+    L3: float,
+    EI: float,
+    GJ: float,
+    c: Array,
+    R: Array,
+    u: Array,
+    kmin: NDArray[np.int64],
+) -> int:
+    """:meth:`Plant.static_transforms`' arithmetic, compiled: the transforms into ``c``,
+    ``R``, ``u`` (3, 3[, 3]) and ``kmin`` (3,); returns how many there are. Points and
+    forces in the reference's order (the sub-arc ends, then the stations; sums row after
+    row, as NumPy's reduction along the first axis; ``L2``, ``L3`` = L², L³ computed by
+    the caller, as Python does), so the same bits (tests/drivers/test_sim_fastpaths.py)."""
+    n = E.shape[0]
+    count = 0
+    any_force = False
+    for k in range(n):
+        for j in range(2):
+            for i in range(3):
+                if F[k, j, i] != 0.0:
+                    any_force = True
+    if not any_force:
+        return 0
+    if torsion:
+        for seg in range(2):
+            k0 = K if seg == 0 else 0
+            kt = kt1 if seg == 0 else kt0
+            kmid = k0 + K // 2
+            x0, x1, x2 = E[kmid - 1, 0], E[kmid - 1, 1], E[kmid - 1, 2]
+            a0, a1, a2 = R1[kmid - 1, 0, 2], R1[kmid - 1, 1, 2], R1[kmid - 1, 2, 2]
+            s0 = 0.0
+            s1 = 0.0
+            s2 = 0.0
+            first = True
+            for which in range(2):
+                pts = E if which == 0 else P
+                for k in range(kmid, n):
+                    d0 = pts[k, 0] - x0
+                    d1 = pts[k, 1] - x1
+                    d2 = pts[k, 2] - x2
+                    f0, f1, f2 = F[k, which, 0], F[k, which, 1], F[k, which, 2]
+                    m0 = d1 * f2 - d2 * f1
+                    m1 = d2 * f0 - d0 * f2
+                    m2 = d0 * f1 - d1 * f0
+                    if first:
+                        s0, s1, s2 = m0, m1, m2
+                        first = False
+                    else:
+                        s0 += m0
+                        s1 += m1
+                        s2 += m2
+            moment = a0 * s0 + a1 * s1 + a2 * s2
+            q = moment / kt
+            c[count, 0], c[count, 1], c[count, 2] = x0, x1, x2
+            _rotation_into(a0 * q, a1 * q, a2 * q, R[count])
+            u[count, 0], u[count, 1], u[count, 2] = 0.0, 0.0, 0.0
+            kmin[count] = kmid
+            count += 1
+    if stem:
+        t0 = 0.0
+        t1 = 0.0
+        t2 = 0.0
+        M0 = 0.0
+        M1 = 0.0
+        M2 = 0.0
+        first = True
+        for which in range(2):
+            pts = E if which == 0 else P
+            for k in range(n):
+                p0, p1, p2 = pts[k, 0], pts[k, 1], pts[k, 2]
+                f0, f1, f2 = F[k, which, 0], F[k, which, 1], F[k, which, 2]
+                m0 = p1 * f2 - p2 * f1
+                m1 = p2 * f0 - p0 * f2
+                m2 = p0 * f1 - p1 * f0
+                if first:
+                    t0, t1, t2, M0, M1, M2 = f0, f1, f2, m0, m1, m2
+                    first = False
+                else:
+                    t0 += f0
+                    t1 += f1
+                    t2 += f2
+                    M0 += m0
+                    M1 += m1
+                    M2 += m2
+        c[count, 0], c[count, 1], c[count, 2] = 0.0, 0.0, 0.0
+        u[count, 0] = t0 * L3 / (3 * EI) + M1 * L2 / (2 * EI)
+        u[count, 1] = t1 * L3 / (3 * EI) - M0 * L2 / (2 * EI)
+        u[count, 2] = 0.0
+        _rotation_into(
+            -t1 * L2 / (2 * EI) + M0 * L / EI,
+            t0 * L2 / (2 * EI) + M1 * L / EI,
+            M2 * L / GJ,
+            R[count],
+        )
+        kmin[count] = -1
+        count += 1
+    return count
+
+
+@njit(
+    (_C2, _C3, _C2, types.int64, types.Array(types.float64, 1, "A", readonly=True)),
+    cache=True,
+)
+def transforms_tip_correction(c: Array, R: Array, u: Array, count: int, tip: Array) -> Array:
+    """The tip's displacement (3,) by the first ``count`` transforms of
+    :func:`static_transforms_kernel` (every one moves the tip, the last sub-arc's point):
+    :meth:`Plant.apply_transforms` on the tip minus the tip, the 1×3 by 3×3 product BLAS's
+    as NumPy's."""
+    q = np.empty((1, 3))
+    q[0, 0], q[0, 1], q[0, 2] = tip[0], tip[1], tip[2]
+    d = np.empty((1, 3))
+    for i in range(count):
+        for j in range(3):
+            d[0, j] = q[0, j] - c[i, j]
+        x = np.dot(d, R[i].T)
+        for j in range(3):
+            q[0, j] = c[i, j] + x[0, j] + u[i, j]
+    out = np.empty(3)
+    for j in range(3):
+        out[j] = q[0, j] - tip[j]
+    return out
+
+
+# The first call's one-time set-up of the BLAS it calls (as mechanics.forward_one's): at
+# import, not in the middle of a real-time loop.
+transforms_tip_correction(np.zeros((3, 3)), np.zeros((3, 3, 3)), np.zeros((3, 3)), 0, np.zeros(3))
 
 
 def _rot_z(phi: float) -> Array:
@@ -521,46 +686,31 @@ class Plant:
         the middle (a twist spread evenly along the segment, applied where it averages).
         Stem: a clamped tube of length L_s; at its free end (the chain base) the loads'
         resultant F and moment M about it give, per bending plane, u = F L³/3EI + M L²/2EI
-        and θ = F L²/2EI + M L/EI, and a twist M_z L / GJ: every point moves by u + θ × p."""
+        and θ = F L²/2EI + M L/EI, and a twist M_z L / GJ: every point moves by u + θ × p.
+
+        The arithmetic is :func:`static_transforms_kernel`'s (compiled)."""
+        n, c, R, u, kmin = self._static_arrays(fw, F)
+        return [(int(kmin[i]), c[i], R[i], u[i]) for i in range(n)]
+
+    def _static_arrays(
+        self, fw: Forward, F: Array
+    ) -> tuple[int, Array, Array, Array, NDArray[np.int64]]:
+        """:meth:`static_transforms` as the kernel's arrays: (count, c, R, u, k_min)."""
         p = self.params
-        out: list[tuple[int, Array, Array, Array]] = []
-        if not (p.stem_bending or p.segment_torsion) or not np.any(F):
-            return out
-        E, P, R1 = fw.E[0], fw.P[0], fw.R1[0]
-        pts = np.concatenate([E, P])
-        f = np.concatenate([F[:, 0], F[:, 1]])
-        idx = np.r_[np.arange(self.n), np.arange(self.n)]
-        zero = np.zeros(3)
-        if p.segment_torsion:
-            K = self.K
-            for k0, kt in ((K, self.torsion_Nmm_rad[1]), (0, self.torsion_Nmm_rad[0])):
-                kmid = k0 + K // 2
-                x_mid = E[kmid - 1]
-                axis = R1[kmid - 1][:, 2]
-                far = idx >= kmid
-                moment = float(axis @ cross3(pts[far] - x_mid, f[far]).sum(axis=0))
-                out.append((kmid, x_mid.copy(), _rotation(axis * (moment / kt)), zero))
-        if p.stem_bending:
-            L = self.nominal.stem_length_mm
-            EI, GJ = self.stem_EI_Nmm2, self.stem_GJ_Nmm2
-            Ft = f.sum(axis=0)
-            M = cross3(pts, f).sum(axis=0)
-            u = np.array(
-                [
-                    Ft[0] * L**3 / (3 * EI) + M[1] * L**2 / (2 * EI),
-                    Ft[1] * L**3 / (3 * EI) - M[0] * L**2 / (2 * EI),
-                    0.0,
-                ]
-            )
-            theta = np.array(
-                [
-                    -Ft[1] * L**2 / (2 * EI) + M[0] * L / EI,
-                    Ft[0] * L**2 / (2 * EI) + M[1] * L / EI,
-                    M[2] * L / GJ,
-                ]
-            )
-            out.append((-1, zero, _rotation(theta), u))
-        return out
+        c = np.empty((3, 3))
+        R = np.empty((3, 3, 3))
+        u = np.empty((3, 3))
+        kmin = np.empty(3, np.int64)
+        if not (p.stem_bending or p.segment_torsion):
+            return 0, c, R, u, kmin
+        L = self.nominal.stem_length_mm
+        kt = self.torsion_Nmm_rad
+        count = static_transforms_kernel(
+            fw.E[0], fw.P[0], fw.R1[0], F, self.K, float(kt[0]), float(kt[1]),
+            p.segment_torsion, p.stem_bending, L, L**2, L**3, self.stem_EI_Nmm2,
+            self.stem_GJ_Nmm2, c, R, u, kmin,
+        )  # fmt: skip
+        return count, c, R, u, kmin
 
     @staticmethod
     def apply_transforms(
@@ -590,9 +740,8 @@ class Plant:
 
     def static_correction(self, fw: Forward, F: Array) -> Array:
         """The tip's displacement (chain frame, mm) by :meth:`static_transforms`."""
-        tip = fw.P[0, -1]
-        tr = self.static_transforms(fw, F)
-        return self.apply_transforms(tr, tip[None], np.array([self.n - 1]))[0] - tip
+        n, c, R, u, _ = self._static_arrays(fw, F)
+        return transforms_tip_correction(c, R, u, n, fw.P[0, -1])
 
     def _anchor(self, w: Array, out: Array, w_eval: Array | None = None) -> Array:
         """Set the predictor's anchor at equilibrium ``w`` for outputs ``out``.
@@ -647,16 +796,14 @@ class Plant:
         self._Ks = np.maximum(ks, 1e-3).tolist()
         if self._slider_loads:
             self._push_rod_loads(w, out)
-        self._transforms = self.static_transforms(fw, F)
-        tip = fw.P[0, -1]
+        n_tr, c_tr, R_tr, u_tr, kmin = self._static_arrays(fw, F)
+        self._transforms = [(int(kmin[i]), c_tr[i], R_tr[i], u_tr[i]) for i in range(n_tr)]
         # The tip's correction, exact at the anchor; between anchors it follows the sliders
         # and the stem rotation through its total derivative D (3×5: the shape moving by
         # the predictor's sensitivity S, and φ turning gravity in the chain frame), by
         # finite differences. A staircase at every anchor would show the loop a 10 Hz
         # sawtooth while the stem turns (0.05 mm per anchor at 1 rad/s).
-        self._corr0 = (
-            self.apply_transforms(self._transforms, tip[None], np.array([self.n - 1]))[0] - tip
-        )
+        self._corr0 = transforms_tip_correction(c_tr, R_tr, u_tr, n_tr, fw.P[0, -1])
         if not self._transforms:
             self._corr_D = np.zeros((3, 5))
         else:

@@ -357,3 +357,108 @@ def test_the_compiled_dead_zone_step_gives_the_plain_steps_bits() -> None:
         assert tr.output_list() == st["out"]
         assert tr.m.tolist() == st["m"] and tr.carriage.tolist() == st["yb"]
     assert np.ptp(np.array(tr.output_list())[2:]) > 0.1
+
+
+def _plain_rotation(rotvec: np.ndarray) -> np.ndarray:
+    """The plant's rotation as it was written in Python floats before it was compiled."""
+    v0, v1, v2 = (float(c) for c in rotvec)
+    angle = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    if angle <= 1e-3:
+        a2 = angle * angle
+        scale = 0.5 - a2 / 48 + a2 * a2 / 3840
+    else:
+        scale = math.sin(angle / 2) / angle
+    x, y, z, w = scale * v0, scale * v1, scale * v2, math.cos(angle / 2)
+    x2, y2, z2, w2 = x * x, y * y, z * z, w * w
+    xy, zw, xz, yw, yz, xw = x * y, z * w, x * z, y * w, y * z, x * w
+    return np.array(
+        [
+            [x2 - y2 - z2 + w2, 2 * (xy - zw), 2 * (xz + yw)],
+            [2 * (xy + zw), -x2 + y2 - z2 + w2, 2 * (yz - xw)],
+            [2 * (xz - yw), 2 * (yz + xw), -x2 - y2 + z2 + w2],
+        ]
+    )
+
+
+def _plain_static_transforms(plant: Any, fw: Any, F: np.ndarray) -> list[Any]:
+    """Plant.static_transforms as it was written in NumPy before it was compiled."""
+    from drivers.sim.mechanics import cross3
+
+    p = plant.params
+    out: list[Any] = []
+    if not (p.stem_bending or p.segment_torsion) or not np.any(F):
+        return out
+    E, P, R1 = fw.E[0], fw.P[0], fw.R1[0]
+    pts = np.concatenate([E, P])
+    f = np.concatenate([F[:, 0], F[:, 1]])
+    idx = np.r_[np.arange(plant.n), np.arange(plant.n)]
+    zero = np.zeros(3)
+    if p.segment_torsion:
+        K = plant.K
+        for k0, kt in ((K, plant.torsion_Nmm_rad[1]), (0, plant.torsion_Nmm_rad[0])):
+            kmid = k0 + K // 2
+            x_mid = E[kmid - 1]
+            axis = R1[kmid - 1][:, 2]
+            far = idx >= kmid
+            moment = float(axis @ cross3(pts[far] - x_mid, f[far]).sum(axis=0))
+            out.append((kmid, x_mid.copy(), _plain_rotation(axis * (moment / kt)), zero))
+    if p.stem_bending:
+        L = plant.nominal.stem_length_mm
+        EI, GJ = plant.stem_EI_Nmm2, plant.stem_GJ_Nmm2
+        Ft = f.sum(axis=0)
+        M = cross3(pts, f).sum(axis=0)
+        u = np.array(
+            [
+                Ft[0] * L**3 / (3 * EI) + M[1] * L**2 / (2 * EI),
+                Ft[1] * L**3 / (3 * EI) - M[0] * L**2 / (2 * EI),
+                0.0,
+            ]
+        )
+        theta = np.array(
+            [
+                -Ft[1] * L**2 / (2 * EI) + M[0] * L / EI,
+                Ft[0] * L**2 / (2 * EI) + M[1] * L / EI,
+                M[2] * L / GJ,
+            ]
+        )
+        out.append((-1, zero, _plain_rotation(theta), u))
+    return out
+
+
+@pytest.mark.parametrize(
+    "flags",
+    [
+        {},
+        {"stem_bending": False},
+        {"segment_torsion": False},
+        {"stem_bending": False, "segment_torsion": False},
+    ],
+)
+def test_compiled_static_transforms_are_the_numpy_ones_to_the_bit(flags: dict[str, bool]) -> None:
+    """The statics' twist and stem bending (compiled) and the tip's correction by them
+    against the NumPy transcription, on random shapes, stem angles, tip loads (none, and
+    zero forces) and the series branch of the rotation (tiny forces)."""
+    robot = SimulatedRobot(NOMINAL, PlantParams(tip_load_g=100.0, **flags), seed=4)
+    plant = robot.plant
+    rng = np.random.default_rng(11)
+    n_tr = 0
+    for k in range(60):
+        w = rng.normal(size=(1, plant.n, 2)) * (0.3 if k % 3 else 0.02)
+        fw = plant.chain.forward(w)
+        F, _ = plant._forces(float(rng.uniform(-3.0, 3.0)))
+        F = F * (10.0 ** rng.uniform(-9.0, 1.0)) if k % 4 else F
+        if k == 5:
+            F = np.zeros_like(F)
+        ref = _plain_static_transforms(plant, fw, F)
+        got = plant.static_transforms(fw, F)
+        assert len(got) == len(ref)
+        n_tr += len(got)
+        for (k1, c1, R1, u1), (k2, c2, R2, u2) in zip(got, ref, strict=True):
+            assert k1 == k2
+            for a, b in ((c1, c2), (R1, R2), (u1, u2)):
+                assert np.array_equal(a, b) and a.shape == b.shape
+        tip = fw.P[0, -1]
+        plain = plant.apply_transforms(ref, tip[None], np.array([plant.n - 1]))[0] - tip
+        assert np.array_equal(plant.static_correction(fw, F), plain)
+    if not flags:
+        assert n_tr == 59 * 3  # all three transforms, but with zero forces

@@ -67,6 +67,7 @@ def test_the_cycles_kernels_have_their_one_signature_after_a_closed_loop_run() -
     on the simulator with frames, identification, the force law and the motor-following
     monitor: still one signature each, so nothing compiled during the run."""
     from drivers.sim import mechanics, transmission
+    from drivers.sim import plant as sim_plant
     from service.config.load import load_scenario
     from service.control import kernels
 
@@ -91,6 +92,9 @@ def test_the_cycles_kernels_have_their_one_signature_after_a_closed_loop_run() -
         mechanics.forward_one,
         transmission._step_kernel,
         transmission._settle_kernel,
+        sim_plant.static_transforms_kernel,
+        sim_plant.transforms_tip_correction,
+        sim_plant._rotation_into,
     ):
         assert len(k.signatures) == 1, (k.__name__, k.signatures)
         assert not k._can_compile, k.__name__  # an explicit signature: never compiles again
