@@ -201,6 +201,82 @@ def _matvec(R: Array, v: Array) -> Array:
     return (R @ v[..., None])[..., 0]
 
 
+def load_gradient_reference(fw: Forward, F: Array) -> Array:
+    """:meth:`ElasticChain.load_gradient` in NumPy (the readable form, and what the compiled
+    kernel is tested against): with the suffix sums F̄_k = Σ_{j≥k} (F_Ej + F_Pj) and
+    Q_k = Σ_{j≥k} (P_j × F_Pj + E_j × F_Ej), the moment about E_k of every load beyond it is
+    τ_k = Q_k - E_k × F̄_k, and ∂/∂w_k = (∂p/∂w)ᵀ R_k⁰ᵀ F̄_k + (∂ω/∂w)ᵀ J_rᵀ R_k¹ᵀ τ_k."""
+    FE, FP = F[..., 0, :], F[..., 1, :]
+    Ftot = FE + FP
+    Fsum = np.add.accumulate(Ftot[:, ::-1], axis=1)[:, ::-1]
+    Q = np.add.accumulate((cross3(fw.P, FP) + cross3(fw.E, FE))[:, ::-1], axis=1)[:, ::-1]
+    tau = Q - cross3(fw.E, Fsum)
+    f_loc = _matvec_t(fw.R0, Fsum)
+    t_jr = _matvec_t(fw.Jr, _matvec_t(fw.R1, tau))
+    g = (f_loc[..., None, :] @ fw.dp)[..., 0, :]
+    # dω/dw maps (w_x, w_y) to (w_y, w_x, 0): its transpose swaps the first two entries.
+    g[..., 0] += t_jr[..., 1]
+    g[..., 1] += t_jr[..., 0]
+    return g
+
+
+_ARR4 = types.Array(types.float64, 4, "A", readonly=True)
+_ARR3 = types.Array(types.float64, 3, "A", readonly=True)
+
+
+@njit((_ARR3, _ARR3, _ARR4, _ARR4, _ARR4, _ARR4, _ARR4), cache=True)
+def load_gradient_kernel(
+    P: Array, E: Array, R0: Array, R1: Array, Jr: Array, dp: Array, F: Array
+) -> Array:
+    """:func:`load_gradient_reference` compiled, for ``F`` (B, n, 2, 3) and a forward pass
+    of B shapes or of one. The same operations in the same order: the suffix sums from
+    the tip, each vector-matrix product as NumPy's for these shapes, a sum over the row
+    index in order (no fused multiply-add), so the same bits."""
+    B = F.shape[0]
+    n = F.shape[1]
+    one = P.shape[0] == 1
+    g = np.empty((B, n, 2))
+    for b in range(B):
+        fb = 0 if one else b
+        s0 = s1 = s2 = q0 = q1 = q2 = 0.0
+        for k in range(n - 1, -1, -1):
+            fe0, fe1, fe2 = F[b, k, 0, 0], F[b, k, 0, 1], F[b, k, 0, 2]
+            fp0, fp1, fp2 = F[b, k, 1, 0], F[b, k, 1, 1], F[b, k, 1, 2]
+            p0, p1, p2 = P[fb, k, 0], P[fb, k, 1], P[fb, k, 2]
+            e0, e1, e2 = E[fb, k, 0], E[fb, k, 1], E[fb, k, 2]
+            c0 = (p1 * fp2 - p2 * fp1) + (e1 * fe2 - e2 * fe1)
+            c1 = (p2 * fp0 - p0 * fp2) + (e2 * fe0 - e0 * fe2)
+            c2 = (p0 * fp1 - p1 * fp0) + (e0 * fe1 - e1 * fe0)
+            if k == n - 1:
+                s0, s1, s2 = fe0 + fp0, fe1 + fp1, fe2 + fp2
+                q0, q1, q2 = c0, c1, c2
+            else:
+                s0 += fe0 + fp0
+                s1 += fe1 + fp1
+                s2 += fe2 + fp2
+                q0 += c0
+                q1 += c1
+                q2 += c2
+            t0 = q0 - (e1 * s2 - e2 * s1)
+            t1 = q1 - (e2 * s0 - e0 * s2)
+            t2 = q2 - (e0 * s1 - e1 * s0)
+            R = R0[fb, k]
+            f0 = s0 * R[0, 0] + s1 * R[1, 0] + s2 * R[2, 0]
+            f1 = s0 * R[0, 1] + s1 * R[1, 1] + s2 * R[2, 1]
+            f2 = s0 * R[0, 2] + s1 * R[1, 2] + s2 * R[2, 2]
+            R = R1[fb, k]
+            u0 = t0 * R[0, 0] + t1 * R[1, 0] + t2 * R[2, 0]
+            u1 = t0 * R[0, 1] + t1 * R[1, 1] + t2 * R[2, 1]
+            u2 = t0 * R[0, 2] + t1 * R[1, 2] + t2 * R[2, 2]
+            R = Jr[fb, k]
+            j0 = u0 * R[0, 0] + u1 * R[1, 0] + u2 * R[2, 0]
+            j1 = u0 * R[0, 1] + u1 * R[1, 1] + u2 * R[2, 1]
+            D = dp[fb, k]
+            g[b, k, 0] = (f0 * D[0, 0] + f1 * D[1, 0] + f2 * D[2, 0]) + j1
+            g[b, k, 1] = (f0 * D[0, 1] + f1 * D[1, 1] + f2 * D[2, 1]) + j0
+    return g
+
+
 @dataclass(frozen=True)
 class ChainSpec:
     """A PCC chain with rods. Shapes: ``n`` sub-arcs, ``m`` rods.
@@ -399,19 +475,13 @@ class ElasticChain:
 
     def load_gradient(self, fw: Forward, F: Array) -> Array:
         """∂(Σ_j F_j·X_j)/∂w, shape (B, n, 2), for point forces ``F`` (B, n, 2, 3) in N:
-        ``F[:, k, 0]`` acts at the end E_k of sub-arc k, ``F[:, k, 1]`` at station P_k."""
-        FE, FP = F[..., 0, :], F[..., 1, :]
-        Ftot = FE + FP
-        Fsum = np.add.accumulate(Ftot[:, ::-1], axis=1)[:, ::-1]
-        Q = np.add.accumulate((cross3(fw.P, FP) + cross3(fw.E, FE))[:, ::-1], axis=1)[:, ::-1]
-        tau = Q - cross3(fw.E, Fsum)
-        f_loc = _matvec_t(fw.R0, Fsum)
-        t_jr = _matvec_t(fw.Jr, _matvec_t(fw.R1, tau))
-        g = (f_loc[..., None, :] @ fw.dp)[..., 0, :]
-        # dω/dw maps (w_x, w_y) to (w_y, w_x, 0): its transpose swaps the first two entries.
-        g[..., 0] += t_jr[..., 1]
-        g[..., 1] += t_jr[..., 0]
-        return g
+        ``F[:, k, 0]`` acts at the end E_k of sub-arc k, ``F[:, k, 1]`` at station P_k
+        (``fw`` one shape or B of them). Compiled (:func:`load_gradient_kernel`), the bits
+        of :func:`load_gradient_reference` (tests/drivers/test_sim_fastpaths.py)."""
+        B = max(F.shape[0], fw.P.shape[0])
+        if F.shape[0] != B:
+            F = np.broadcast_to(F, (B, *F.shape[1:]))
+        return load_gradient_kernel(fw.P, fw.E, fw.R0, fw.R1, fw.Jr, fw.dp, F)
 
     def energy(self, w: Array, a: Array, F: Array) -> float:
         """U(w) in N·mm for one configuration: w (n,2), rod actuation a (m,) mm, forces F

@@ -462,3 +462,25 @@ def test_compiled_static_transforms_are_the_numpy_ones_to_the_bit(flags: dict[st
         assert np.array_equal(plant.static_correction(fw, F), plain)
     if not flags:
         assert n_tr == 59 * 3  # all three transforms, but with zero forces
+
+
+@pytest.mark.parametrize("scale", [1e-5, 0.05, 0.6])
+def test_compiled_load_gradient_is_the_numpy_one_to_the_bit(scale: float) -> None:
+    """ElasticChain.load_gradient (compiled) against load_gradient_reference (NumPy) for one
+    shape and many loads (the anchor's, the tip Jacobian's), a batch of shapes (the
+    Hessian's, with broadcast loads) and one load for many shapes."""
+    from drivers.sim.mechanics import load_gradient_reference
+
+    chain = SimulatedRobot(NOMINAL, seed=0).plant.chain
+    rng = np.random.default_rng(int(scale * 1e6) + 7)
+    for k in range(40):
+        n_shapes, n_loads = [(1, 1), (1, 5), (1, 3), (6, 6), (4, 1)][k % 5]
+        fw = chain.forward(rng.normal(size=(n_shapes, chain.n, 2)) * scale)
+        F = rng.normal(size=(n_loads, chain.n, 2, 3)) * 10.0 ** rng.uniform(-4.0, 1.0)
+        F[:, rng.integers(chain.n)] = 0.0
+        if n_shapes == n_loads and k % 2:
+            F = np.broadcast_to(F[:1], F.shape)
+        ref = load_gradient_reference(fw, F)
+        got = chain.load_gradient(fw, F)
+        assert got.shape == ref.shape == (max(n_shapes, n_loads), chain.n, 2)
+        assert np.array_equal(got, ref)

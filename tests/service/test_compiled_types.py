@@ -90,6 +90,7 @@ def test_the_cycles_kernels_have_their_one_signature_after_a_closed_loop_run() -
         kernels.ekf_predict,
         kernels.ekf_correct,
         mechanics.forward_one,
+        mechanics.load_gradient_kernel,
         transmission._step_kernel,
         transmission._settle_kernel,
         sim_plant.static_transforms_kernel,
