@@ -412,6 +412,72 @@ def transforms_tip_correction(c: Array, R: Array, u: Array, count: int, tip: Arr
 transforms_tip_correction(np.zeros((3, 3)), np.zeros((3, 3, 3)), np.zeros((3, 3)), 0, np.zeros(3))
 
 
+_W1 = types.Array(types.float64, 1, "C")
+_GLIDE_SIG = (
+    _C1, _C1, types.float64, _C1, _C2, types.boolean, _C1, _C2, types.boolean,
+    types.float64, types.float64, types.float64, _C2, _W2, _C1, _C2, _W1, _W1, _W1,
+)  # fmt: skip
+
+
+@njit(_GLIDE_SIG, cache=True)
+def glide_kernel(
+    out: Array,
+    s_star: Array,
+    phi_star: float,
+    corr0: Array,
+    corr_D: Array,
+    new_corr: bool,
+    w_star: Array,
+    S: Array,
+    inertia: bool,
+    a_feed: float,
+    a_rot: float,
+    v_rot: float,
+    S_inertia: Array,
+    Z: Array,
+    w_eq_prev: Array,
+    Phi: Array,
+    corr_out: Array,
+    w_eq_out: Array,
+    w_dyn_out: Array,
+) -> None:
+    """A step between correctors (:meth:`Plant.step`'s common case), compiled: with
+    d = (sliders - s*, φ - φ*) the tip's correction corr0 + D d (if ``new_corr``), the
+    predicted equilibrium w* + S d, the stem's d'Alembert shift (if ``inertia`` and it is
+    above 1e-9) and the exact step of the mode, Z ← Φ Z about the new target (in place),
+    w_dyn = w_eq + Z₀. The products are BLAS's as NumPy's and the rest the same operations
+    in order: the same bits as the Python path (tests/drivers/test_sim_fastpaths.py)."""
+    d = np.empty(5)
+    d[0] = out[2] - s_star[0]
+    d[1] = out[3] - s_star[1]
+    d[2] = out[4] - s_star[2]
+    d[3] = out[5] - s_star[3]
+    d[4] = out[0] - phi_star
+    if new_corr:
+        cd = np.dot(corr_D, d)
+        for i in range(3):
+            corr_out[i] = corr0[i] + cd[i]
+    n = w_star.shape[0]
+    sd = np.dot(S, d)
+    for i in range(n):
+        w_eq_out[i] = w_star[i] + sd[i]
+    if inertia and abs(a_feed) * 1e-3 + abs(a_rot) + v_rot * v_rot > 1e-9:
+        acc = np.empty(3)
+        acc[0] = a_feed * 1e-3
+        acc[1] = a_rot
+        acc[2] = v_rot * v_rot
+        si = np.dot(S_inertia, acc)
+        for i in range(n):
+            w_eq_out[i] = w_eq_out[i] + si[i]
+    for i in range(n):
+        Z[0, i] += w_eq_prev[i] - w_eq_out[i]
+    zn = np.dot(Phi, Z)
+    for i in range(n):
+        Z[0, i] = zn[0, i]
+        Z[1, i] = zn[1, i]
+        w_dyn_out[i] = w_eq_out[i] + zn[0, i]
+
+
 def _rot_z(phi: float) -> Array:
     c, s = math.cos(phi), math.sin(phi)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -467,7 +533,7 @@ class _SecondOrder:
                 ]
             ).reshape(2, 2)
         A = np.array([[0.0, 1.0], [-omega * omega, -2.0 * z * omega]])
-        return np.asarray(expm(A * dt), dtype=float)
+        return np.ascontiguousarray(expm(A * dt), dtype=float)
 
 
 class Plant:
@@ -530,6 +596,9 @@ class Plant:
         self._corr0 = np.zeros(3)
         self._corr_D = np.zeros((3, 5))
         self._corr_out: list[float] = []
+        #: The common step in one compiled call (glide_kernel); False: the general path only
+        #: (tests compare the two).
+        self.glide = True
         self._t_slow = -math.inf
         self._transforms: list[tuple[int, Array, Array, Array]] = []
         g = np.asarray(params.gravity_dir, dtype=float)
@@ -785,6 +854,7 @@ class Plant:
         self._S_tip = self.Hinv @ lg[2:5].T
         self.w_star = w.reshape(-1).copy()
         self.s_star = [float(x) for x in out[2:6]]
+        self._s_star_a = np.array(self.s_star)
         self.phi_star = phi
         self.S = self.Hinv @ np.column_stack([self.GtKP, lg[1]])
         # Each slider's stiffness with the arm relaxing (the diagonal of the Schur
@@ -915,8 +985,37 @@ class Plant:
         self.t_s += dt_s
         self._pose = None
         out = tr.output_list()
-        self._update_corr(out)
         params = self.params
+        omega = self.omega
+        if (
+            self.glide
+            and not params.exact
+            and self._pendulum is None
+            and not math.isinf(omega)
+            and self.t_s - self._t_corrector < params.corrector_period_s - 1e-12
+        ):
+            # The common step, between correctors, in one compiled call (the same bits as
+            # the general path below).
+            new_corr = out != self._corr_out
+            if new_corr:
+                self._corr_out = out
+                corr = np.empty(3)
+            else:
+                corr = self._corr
+            n2 = self.w_star.shape[0]
+            w_eq, w_dyn = np.empty(n2), np.empty(n2)
+            b = tr.base_acceleration
+            glide_kernel(
+                tr._out, self._s_star_a, self.phi_star, self._corr0, self._corr_D, new_corr,
+                self.w_star, self.S, params.base_inertia, b[1], b[0], tr.base_velocity[0],
+                self._S_inertia, self._Z, self.w_eq, self._dyn.matrix(omega, dt_s), corr,
+                w_eq, w_dyn,
+            )  # fmt: skip
+            self._corr = corr
+            self.w_eq = w_eq
+            self.w_dyn = w_dyn
+            return
+        self._update_corr(out)
         if params.exact:
             self._equilibrate()
             w_eq = self.w_star

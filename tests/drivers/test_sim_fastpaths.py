@@ -484,3 +484,37 @@ def test_compiled_load_gradient_is_the_numpy_one_to_the_bit(scale: float) -> Non
         got = chain.load_gradient(fw, F)
         assert got.shape == ref.shape == (max(n_shapes, n_loads), chain.n, 2)
         assert np.array_equal(got, ref)
+
+
+@pytest.mark.parametrize("load_g", [0.0, 100.0])
+@pytest.mark.parametrize("base_inertia", [True, False])
+def test_compiled_common_step_is_the_general_one_to_the_bit(
+    load_g: float, base_inertia: bool
+) -> None:
+    """Plant.step between correctors (glide_kernel) against the general path on the same
+    plant and motion: a loaded reversal with a load change mid-way, steps split at tracker
+    frames; the shape, its target, its velocity, the tip correction and the tracked tip
+    equal at every step."""
+    plant_params = PlantParams(tip_load_g=load_g, base_inertia=base_inertia)
+    a, b = (SimulatedRobot(NOMINAL, plant_params, seed=5) for _ in range(2))
+    b.plant.glide = False
+    n = 400
+    seen = 0
+    for i in range(n):
+        frames = []
+        for robot in (a, b):
+            _drive(robot, i, n)
+            frames.append(robot.tracker.latest())
+        pa, pb = a.plant, b.plant
+        for name in ("w_dyn", "w_eq", "_corr", "_Z", "w_star"):
+            assert np.array_equal(getattr(pa, name), getattr(pb, name)), (i, name)
+        assert np.array_equal(a.truth().tip_mm, b.truth().tip_mm)
+        fa, fb = frames
+        if fa is None or fb is None:
+            assert fa is fb
+            continue
+        assert (fa.position_mm is None) == (fb.position_mm is None)
+        if fa.position_mm is not None and fb.position_mm is not None:
+            assert np.array_equal(fa.position_mm, fb.position_mm)
+            seen += 1
+    assert seen > 300
