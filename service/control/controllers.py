@@ -340,8 +340,10 @@ class QPController:
         w: dict[str, Any] = {k: v for k, v in values.items() if k in weight_keys}
         if "task_weight" in w:
             w["task_weight"] = (float(w["task_weight"]),) * 3
-        law = dataclasses.replace(self.law, **law_values)
-        weights = dataclasses.replace(self.weights, **w)
+        # Only what changes is rebuilt: new weights rebuild the compiled step (and drop its
+        # warm start), which a new lead (the adaptive lead, every few frames) must not.
+        law = dataclasses.replace(self.law, **law_values) if law_values else self.law
+        weights = dataclasses.replace(self.weights, **w) if w else self.weights
         self.law, self.weights = law, weights
 
     def reset(self, chi: Array) -> None:

@@ -6,6 +6,7 @@ and rows active for a good part of the run."""
 import dataclasses
 
 import numpy as np
+import pytest
 from ideal_plant import IdealRobot
 
 import kinematics
@@ -51,3 +52,27 @@ def test_the_fused_step_commands_what_the_reference_path_commands() -> None:
     fused = runs[0][2]
     assert fused._fused is not None  # the fused path ran
     assert fused._fused.weights.damping == 3e-4  # and was rebuilt for the new weights
+
+
+def test_a_new_lead_keeps_the_compiled_step_and_new_weights_rebuild_it() -> None:
+    """The adaptive lead changes the law every few frames: that must not rebuild the
+    compiled step (its packed constants and its warm start); a new cost weight must."""
+    loop, _, ctrl = _loop("fused")
+    loop.command("enable")
+    p0 = loop.model_tip()
+    loop.set_reference(trajectories.line_trajectory(p0, p0 + np.array([20.0, 0.0, 0.0])))
+    loop.run_until(0.2)
+    fs = ctrl._fused
+    assert fs is not None
+    weights = ctrl.weights
+    ctrl.set_gains(lead_s=0.01, lead2_s2=1e-4)
+    assert ctrl.law.lead_s == 0.01 and ctrl.law.lead2_s2 == 1e-4
+    assert ctrl.weights is weights
+    loop.run_until(0.4)
+    assert ctrl._fused is fs
+    ctrl.set_gains(damping=2e-4)
+    loop.run_until(0.6)
+    assert ctrl._fused is not fs and ctrl._fused is not None
+    assert ctrl._fused.weights.damping == 2e-4
+    with pytest.raises(ValueError, match="lead_s"):
+        ctrl.set_gains(lead_s=-1.0)
