@@ -323,6 +323,24 @@ def step_is_clean(
     return True
 
 
+_CMAT = types.Array(types.float64, 2, "C", readonly=True)
+
+
+@njit((VECTOR, VECTOR, F8, _CMAT), cache=True)
+def advance_and_map(
+    chi: Array, chi_dot: Array, dt_s: float, M: Array
+) -> tuple[Array, Array, Array]:
+    """The loop's χ ← χ + χ̇ dt and its motor map, in one call: (χ + χ̇ dt, M (χ + χ̇ dt),
+    M χ̇), each a new array; the products BLAS's, as NumPy's ``M @ v``."""
+    n = chi.shape[0]
+    c = np.empty(n)
+    v = np.empty(n)
+    for i in range(n):
+        c[i] = chi[i] + chi_dot[i] * dt_s
+        v[i] = chi_dot[i]
+    return c, np.dot(M, c), np.dot(M, v)
+
+
 @njit((VECTOR, VECTOR, VECTOR, VECTOR, _B, F8, F8, F8, F8), cache=True)
 def qp_law_xdot(
     p_d: Array,
@@ -422,6 +440,7 @@ def _warm_blas() -> None:
     theta, P = ekf_predict(np.zeros(N_THETA), np.eye(N_THETA), 0.01)
     z = np.zeros(3)
     ekf_correct(theta, P, z, True, z, z, z, np.zeros(N_THETA), 1.0)
+    advance_and_map(np.zeros(6), np.zeros(6), 0.002, np.eye(6))
 
 
 _warm_blas()

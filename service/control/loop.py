@@ -38,7 +38,7 @@ from service.control.compensation import BacklashCompensationParams, BacklashCom
 from service.control.controllers import ControlInput, Controller, ControlOutput
 from service.control.estimator import EstimatorParams, TipEstimator
 from service.control.identification import lead_terms
-from service.control.kernels import step_is_clean
+from service.control.kernels import advance_and_map, step_is_clean
 from service.control.safety import (
     LATE_FRAMES_TO_ESCALATE,
     Governed,
@@ -666,8 +666,8 @@ class ServoLoop:
             if why is not None:
                 self._escalate(why, t)
         if self.state.motion_allowed and hold is None:
-            e = p_d - p_fb
-            err = math.sqrt(float(e @ e))
+            e0, e1, e2 = (p_d - p_fb).tolist()
+            err = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)  # e @ e's bits, in floats
             why = self.error_monitor.record(t, err)
             if why is not None:
                 self.state.fault(why, t)
@@ -727,12 +727,12 @@ class ServoLoop:
             g = govern(self.chi, out.chi_dot, dt, self.position_rows, self.velocity_rows)
         self._watch_position_limits(out, g.limiting, t)
         chi_prev = self.chi
-        self.chi = self.chi + g.chi_dot * dt
+        # χ + χ̇ dt, M χ and M χ̇ in one compiled call (NumPy's bits).
+        self.chi, motors, motor_rate = advance_and_map(self.chi, g.chi_dot, dt, self.M)
         self.chi_dot = g.chi_dot
 
         # 7. motors
-        motors = self.M @ self.chi
-        motors = self.compensator.apply(motors, self.M @ self.chi_dot, dt)
+        motors = self.compensator.apply(motors, motor_rate, dt)
         if first_non_finite(motors=motors) is not None:
             # Unreachable unless the model is broken; never send it.
             self.stats.rejected_inputs["motors"] += 1

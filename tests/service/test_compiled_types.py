@@ -87,6 +87,7 @@ def test_the_cycles_kernels_have_their_one_signature_after_a_closed_loop_run() -
         kernels.following_record,
         kernels.step_is_clean,
         kernels.qp_law_xdot,
+        kernels.advance_and_map,
         kernels.ekf_predict,
         kernels.ekf_correct,
         mechanics.forward_one,

@@ -302,3 +302,28 @@ def test_the_identifier_kernels_give_the_numpy_update() -> None:
             np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-15)
         if not excited:
             assert np.array_equal(got[0][:3], th1[:3])  # held: ω, ζ, δ do not move
+
+
+def test_the_advance_kernel_gives_numpys_step_and_motor_map() -> None:
+    """χ + χ̇ dt, M χ and M χ̇ (the loop's motor matrix) as NumPy computes them, also for
+    a χ̇ that is a strided view, and three new arrays every call."""
+    import kinematics
+    from service.config import build
+    from service.config.load import load_scenario
+
+    sc = load_scenario("scenarios/paper_closed_100g.toml", [])
+    M = build.build_loop(sc, build.open_plant(sc), None).loop.M
+    assert M.flags.c_contiguous
+    rng = np.random.default_rng(3)
+    chi = kinematics.rest_configuration(kinematics.ManipulatorParams())
+    for k in range(500):
+        wide = rng.normal(size=12) * 10.0 ** rng.uniform(-6.0, 1.0)
+        chi_dot = wide[::2] if k % 2 else wide[:6].copy()
+        dt = float(rng.choice([0.002, 0.001, 0.0013]))
+        c, m, mdot = kernels.advance_and_map(chi, chi_dot, dt, M)
+        ref = chi + chi_dot * dt
+        assert _bits(c) == _bits(ref)
+        assert _bits(m) == _bits(M @ ref)
+        assert _bits(mdot) == _bits(M @ chi_dot)
+        assert c is not chi and not np.shares_memory(c, chi)
+        chi = c
