@@ -478,6 +478,47 @@ def glide_kernel(
         w_dyn_out[i] = w_eq_out[i] + zn[0, i]
 
 
+@njit((_C1, _C2, _C1, types.boolean, _C1, types.float64, types.float64, _C2, _C1), cache=True)
+def chain_tip_world(
+    p0: Array,
+    J: Array,
+    dw: Array,
+    linear: bool,
+    corr: Array,
+    phi: float,
+    d: float,
+    R: Array,
+    t: Array,
+) -> Array:
+    """:meth:`Plant.world_point` of (p₀ + J dw if ``linear`` else p₀) + corr, compiled:
+    R_base (R_z(φ) p + d e_z) + t_base (mm), the product J dw BLAS's as NumPy's and the
+    rest the same float operations in order (the same bits)."""
+    if linear:
+        jd = np.dot(J, dw)
+        x = (p0[0] + jd[0]) + corr[0]
+        y = (p0[1] + jd[1]) + corr[1]
+        z = (p0[2] + jd[2]) + corr[2]
+    else:
+        x = p0[0] + corr[0]
+        y = p0[1] + corr[1]
+        z = p0[2] + corr[2]
+    c = math.cos(phi)
+    s = math.sin(phi)
+    q0 = c * x - s * y
+    q1 = s * x + c * y
+    q2 = z + d
+    out = np.empty(3)
+    for i in range(3):
+        out[i] = R[i, 0] * q0 + R[i, 1] * q1 + R[i, 2] * q2 + t[i]
+    return out
+
+
+# BLAS's one-time set-up at import (as for transforms_tip_correction).
+chain_tip_world(
+    np.zeros(3), np.zeros((3, 2)), np.zeros(2), True, np.zeros(3), 0.0, 0.0, np.eye(3), np.zeros(3)
+)
+
+
 def _rot_z(phi: float) -> Array:
     c, s = math.cos(phi), math.sin(phi)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -629,6 +670,8 @@ class Plant:
         # Plain floats for the per-cycle tip transform (3-vectors: numpy calls cost more
         # than the arithmetic).
         self._base_R_rows = [[float(x) for x in row] for row in geometry.base_R]
+        self._base_R = np.ascontiguousarray(geometry.base_R, dtype=np.float64)
+        self._base_t = np.ascontiguousarray(geometry.base_t, dtype=np.float64)
         self._base_t_list = [float(x) for x in geometry.base_t]
         lim = params.tip_linearisation_rad
         # The cheap test |dw|₂² ≤ 0.999 lim² implies |dw|_∞ < lim; a tiny lim (whose square
@@ -1112,11 +1155,13 @@ class Plant:
         own, so what anybody looks at never changes the plant's later tips. The arrays
         returned are never modified later (a re-linearisation rebinds them), so they can
         be kept to evaluate the tip afterwards."""
-        if observer and not self.params.exact and not self._relinearise(w, self._lin_w):
-            return self._lin_p, self._lin_J, w - self._lin_w
-        lin_w = self._obs_w if observer else self._lin_w
-        dw = w - lin_w
-        if self.params.exact or self._relinearise(w, lin_w):
+        exact = self.params.exact
+        dw = w - self._lin_w
+        if observer and not exact and not self._far(dw):
+            return self._lin_p, self._lin_J, dw
+        if observer:
+            dw = w - self._obs_w
+        if exact or self._far(dw):
             F = np.zeros((3, self.n, 2, 3))
             F[:, -1, 1, :] = np.eye(3)
             fw = self.chain.forward(w.reshape(1, self.n, 2))
@@ -1131,8 +1176,8 @@ class Plant:
             return self._obs_p, self._obs_J, dw
         return self._lin_p, self._lin_J, dw
 
-    def _relinearise(self, w: Array, lin_w: Array) -> bool:
-        dw = w - lin_w
+    def _far(self, dw: Array) -> bool:
+        """Whether a shape dw (rad) from the linearisation's needs a new one."""
         if float(dw.dot(dw)) <= self._lin_dot_bound:
             # |dw|_∞ ≤ |dw|₂: the dot product settles the common case at a third of the cost.
             return False
@@ -1141,6 +1186,18 @@ class Plant:
     def _tip_chain(self, w: Array, observer: bool = False) -> Array:
         p0, J, dw = self.tip_terms(w, observer)
         return (p0 if dw is None else p0 + J.dot(dw)) + self._corr
+
+    def tip_world(
+        self, p0: Array, J: Array, dw: Array | None, corr: Array, phi_rad: float, d_mm: float
+    ) -> Array:
+        """The tip of :meth:`tip_terms`' (p₀, J, dw) with the static correction ``corr``, in
+        the nominal base frame (mm): :meth:`world_point` of (p₀ + J dw) + corr, compiled
+        (:func:`chain_tip_world`, the same bits)."""
+        linear = dw is not None
+        return chain_tip_world(
+            p0, J, dw if dw is not None else p0, linear, corr, phi_rad, d_mm,
+            self._base_R, self._base_t,
+        )  # fmt: skip
 
     def world_point(self, phi_rad: float, d_mm: float, p_chain_mm: Array) -> Array:
         """A chain-frame point (3,) in the nominal base frame for stem rotation φ and feed d:
@@ -1163,14 +1220,15 @@ class Plant:
 
     def tip_mm(self) -> Array:
         """True tip (tracked sphere) in the nominal base frame, mm."""
-        out = self.transmission.output_list()
-        return self.world_point(out[0], out[1], self._tip_chain(self.w_dyn))
+        out = self.transmission._out
+        return self.tip_world(*self.tip_terms(self.w_dyn), self._corr, out[0], out[1])
 
     def tip_static_mm(self) -> Array:
         """Tip at the current static equilibrium (no dynamics), base frame, mm (an
         observer's evaluation: it never changes the plant's linearisation)."""
-        out = self.transmission.output_list()
-        return self.world_point(out[0], out[1], self._tip_chain(self.w_eq, observer=True))
+        out = self.transmission._out
+        terms = self.tip_terms(self.w_eq, observer=True)
+        return self.tip_world(*terms, self._corr, out[0], out[1])
 
     def tip_exact_mm(self) -> Array:
         """Tip from the exact forward kinematics of the current shape (no linearisation)."""

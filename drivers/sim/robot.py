@@ -86,9 +86,7 @@ class Truth:
         # Cached by hand: read every cycle by the runner, where functools.cached_property's
         # per-instance lock would cost more than the tip itself.
         if self._tip_mm is None:
-            p0, J, dw = self._tip
-            p = (p0 if dw is None else p0 + J.dot(dw)) + self._corr
-            self._tip_mm = self._plant.world_point(self._out[0], self._out[1], p)
+            self._tip_mm = self._plant.tip_world(*self._tip, self._corr, self._out[0], self._out[1])
         return self._tip_mm
 
     @cached_property

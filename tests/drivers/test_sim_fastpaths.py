@@ -518,3 +518,19 @@ def test_compiled_common_step_is_the_general_one_to_the_bit(
             assert np.array_equal(fa.position_mm, fb.position_mm)
             seen += 1
     assert seen > 300
+
+
+def test_compiled_world_tip_is_world_point_of_the_linear_tip_to_the_bit() -> None:
+    """Plant.tip_world (compiled) against world_point((p0 + J dw) + corr) on random
+    linearisations, shapes, stem angles and feeds, and for an exact tip (no dw)."""
+    plant = SimulatedRobot(NOMINAL, PlantParams(tip_load_g=100.0), seed=6).plant
+    rng = np.random.default_rng(12)
+    for k in range(300):
+        p0 = rng.normal(size=3) * 100.0
+        J = np.ascontiguousarray(rng.normal(size=(3, 2 * plant.n)) * 50.0)
+        dw = rng.normal(size=2 * plant.n) * 10.0 ** rng.uniform(-8.0, -2.0)
+        corr = rng.normal(size=3) * 0.1
+        phi, d = float(rng.uniform(-3.2, 3.2)), float(rng.uniform(0.0, 120.0))
+        lin = None if k % 7 == 0 else dw
+        ref = plant.world_point(phi, d, (p0 if lin is None else p0 + J.dot(lin)) + corr)
+        assert np.array_equal(plant.tip_world(p0, J, lin, corr, phi, d), ref)
