@@ -519,6 +519,29 @@ chain_tip_world(
 )
 
 
+@njit((_C2, _C1, _C1, _C1, _C1, _C1, _W1, _W1, _W1, _C1), cache=True)
+def slider_loads_kernel(
+    PtKG: Array,
+    w_eq: Array,
+    c: Array,
+    z: Array,
+    out: Array,
+    Ks: Array,
+    F: Array,
+    K: Array,
+    yF: Array,
+    yb: Array,
+) -> None:
+    """:meth:`Plant._slider_force` into the transmission's views (its
+    ``set_slider_loads``): F_j = (Pᵀ K G w_eq)_j - c_j (s_j + z_j), K ← Ks, yF ← yb; the
+    product BLAS's as NumPy's (the same bits)."""
+    bw = np.dot(PtKG, w_eq)
+    for j in range(4):
+        F[j] = bw[j] - c[j] * (out[j + 2] + z[j])
+        K[j] = Ks[j]
+        yF[j] = yb[j]
+
+
 def _rot_z(phi: float) -> Array:
     c, s = math.cos(phi), math.sin(phi)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -622,6 +645,7 @@ class Plant:
         # The rods' action on the sliders is needed by the dead zone and by the
         # load-dependent channel friction only.
         self._slider_loads = params.backlash_model == "dead_zone" or params.rod_friction_coeff > 0.0
+        self._slider_views = self.transmission.slider_load_views()
         self._absP = np.abs(self.P)
         # Axial stiffness of each slider's rods (N/mm): what the channel friction strains.
         self._rod_k_slider = (self._absP.T @ self.k_axial).tolist()
@@ -629,6 +653,8 @@ class Plant:
         self._PtKG = (self.GtKP).T.copy()
         self._PtKP_diag = (self._absP.T @ self.k_axial).tolist()
         self._zero_list = [float(x) for x in geometry.slider_zero_mm]
+        self._PtKP_a = np.array(self._PtKP_diag)
+        self._zero_a = np.array(self._zero_list)
         self.torsion_Nmm_rad = torsion_stiffness(nominal, geometry, params)
         self.stem_EI_Nmm2, self.stem_GJ_Nmm2 = stem_section(params)
         # The tip's static correction for the stem's bending and the segments' twist (chain
@@ -745,6 +771,15 @@ class Plant:
 
     def _push_slider_loads(self, out: list[float]) -> None:
         self.transmission.set_slider_loads(self._slider_force(out), self._Ks)
+
+    def _push_slider_loads_now(self) -> None:
+        """:meth:`_push_slider_loads` at the transmission's outputs now, compiled
+        (:func:`slider_loads_kernel`, the same bits)."""
+        F, K, yF, yb = self._slider_views
+        slider_loads_kernel(
+            self._PtKG, self.w_eq, self._PtKP_a, self._zero_a, self.transmission._out,
+            self._Ks_a, F, K, yF, yb,
+        )  # fmt: skip
 
     def _push_rod_loads(self, w: Array, out: Array | list[float]) -> None:
         L = self._absP.T.dot(np.abs(self.rod_forces_N(w, out)))
@@ -907,6 +942,7 @@ class Plant:
             self.GtKP * self.S[:, :4], axis=0
         )
         self._Ks = np.maximum(ks, 1e-3).tolist()
+        self._Ks_a = np.array(self._Ks)
         if self._slider_loads:
             self._push_rod_loads(w, out)
         n_tr, c_tr, R_tr, u_tr, kmin = self._static_arrays(fw, F)
@@ -1023,7 +1059,7 @@ class Plant:
             return
         tr = self.transmission
         if self._slider_loads:
-            self._push_slider_loads(tr.output_list())
+            self._push_slider_loads_now()
         tr.step(dt_s)
         self.t_s += dt_s
         self._pose = None

@@ -191,6 +191,12 @@ class Transmission:
         self._K[:] = stiffness_N_mm
         self._yF[:] = self._yb
 
+    def slider_load_views(self) -> tuple[Array, Array, Array, Array]:
+        """The views :meth:`set_slider_loads` writes, (F, K, yF, yb) (4 each), for a compiled
+        caller that sets the loads itself (``plant.slider_loads_kernel``): F and K as
+        given, yF ← yb."""
+        return self._F, self._K, self._yF, self._yb
+
     def set_rod_loads(self, rod_load_N: list[float], rod_stiffness_N_mm: list[float]) -> None:
         """The rod load L = Σ|f_rod| each slider carries (N) and its rods' axial stiffness
         k_r (N/mm): they set the guide's and the channels' friction. Changes slowly (the

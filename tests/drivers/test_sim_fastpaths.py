@@ -534,3 +534,23 @@ def test_compiled_world_tip_is_world_point_of_the_linear_tip_to_the_bit() -> Non
         lin = None if k % 7 == 0 else dw
         ref = plant.world_point(phi, d, (p0 if lin is None else p0 + J.dot(lin)) + corr)
         assert np.array_equal(plant.tip_world(p0, J, lin, corr, phi, d), ref)
+
+
+def test_compiled_slider_loads_are_the_python_ones_to_the_bit() -> None:
+    """The rods' loads on the sliders written by slider_loads_kernel against
+    set_slider_loads(_slider_force(out), Ks), along a loaded motion."""
+    a, b = (SimulatedRobot(NOMINAL, PlantParams(tip_load_g=100.0), seed=9) for _ in range(2))
+    n = 120
+    for i in range(n):
+        for robot in (a, b):
+            _drive(robot, i, n)
+        pa, pb = a.plant, b.plant
+        assert np.array_equal(pa.w_eq, pb.w_eq) and np.array_equal(pa._Ks_a, pb._Ks)
+        pa._push_slider_loads_now()
+        pb._push_slider_loads(pb.transmission.output_list())
+        assert _bits_of(pa.transmission._st) == _bits_of(pb.transmission._st)
+        assert np.abs(pa.transmission._F).max() > 0.0
+
+
+def _bits_of(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype=np.float64).tobytes()

@@ -99,6 +99,7 @@ def test_the_cycles_kernels_have_their_one_signature_after_a_closed_loop_run() -
         sim_plant._rotation_into,
         sim_plant.glide_kernel,
         sim_plant.chain_tip_world,
+        sim_plant.slider_loads_kernel,
     ):
         assert len(k.signatures) == 1, (k.__name__, k.signatures)
         assert not k._can_compile, k.__name__  # an explicit signature: never compiles again
