@@ -28,6 +28,7 @@ from kinematics.compiled import SERIES_COEFFS, tip_and_jacobian_kernel
 from service.config import build
 from service.config.load import load_scenario
 from service.control.controllers import ControlInput, QPController
+from service.control.kernels import advance_and_map
 from service.control.safety import first_non_finite
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -97,8 +98,8 @@ def main() -> None:
         piece("  FusedStep.step (the one call)",
               lambda: fs.step(inp.chi, xr, inp.chi_dot_prev, dt, J))  # fmt: skip
         piece("  FusedStep.brief", fs.brief)
-    piece("χ + χ̇ dt", lambda: lp.chi + out.chi_dot * dt)
-    piece("M χ and M χ̇ (NumPy)", lambda: (lp.M @ lp.chi, lp.M @ lp.chi_dot))
+    piece("χ + χ̇ dt, M χ and M χ̇ (one kernel)",
+          lambda: advance_and_map(lp.chi, out.chi_dot, dt, lp.M))  # fmt: skip
     m, r = lp.M @ lp.chi, lp.M @ lp.chi_dot
     piece("compensator.apply", lambda: lp.compensator.apply(m, r, dt))
     piece("link.send_setpoints (simulator)", lambda: lp.link.send_setpoints(lp.motors_sent, t))
