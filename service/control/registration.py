@@ -28,7 +28,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 import kinematics
@@ -128,6 +127,10 @@ def fit_registration(
     if prior is not None:
         z0[:3] = np.asarray(prior[0], dtype=float)
         z0[3:] = yc - Rotation.from_rotvec(z0[:3]).apply(xc)
+    # Imported here: scipy.optimize takes 50-80 ms to import, and every contiq command (and
+    # every sweep worker) imports this module for its error class.
+    from scipy.optimize import least_squares
+
     sol = least_squares(residual, z0, loss="soft_l1", f_scale=0.5)
     rv, t = sol.x[:3], sol.x[3:]
     T = np.eye(4)
