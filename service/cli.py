@@ -14,14 +14,15 @@ from typing import Any
 
 import numpy as np
 
-import kinematics
-from drivers.interfaces import LinkError
-from service.control.calibration import CalibrationError
-from service.control.registration import RegistrationError
+# Nothing heavy at import (numba's kernels, the simulator): each command imports what it
+# needs, so `contiq --help` answers at once and a sweep starts its workers before its own
+# imports (service.workers).
 
 
 def _cmd_vertices(args: argparse.Namespace) -> int:
     """Each vertex of the paper's cube, an in-limit configuration reaching it, the residual."""
+    import kinematics
+
     params = kinematics.ManipulatorParams()
     centre = kinematics.default_cube_center_mm(params)
     rows = []
@@ -241,10 +242,29 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def _cmd_paper(args: argparse.Namespace) -> int:
+    from service.workers import Interrupted, new_pool, stop_on_signals, warm_pool
+
+    pool = None
+    try:
+        # One scope for the signals from the workers' start on: SIGTERM's default action would
+        # end this process before any cleanup (service.workers.stop_on_signals).
+        with stop_on_signals():
+            if args.workers > 1:
+                pool = new_pool(args.workers)
+                warm_pool(pool, args.workers, ("service.paper",))
+            return _paper(args, pool)
+    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
+        code = exc.exit_code if isinstance(exc, Interrupted) else 130
+        print(f"\ncontiq paper: interrupted, no table written (exit {code})", file=sys.stderr)
+        return code
+    finally:
+        _end_pool(pool)
+
+
+def _paper(args: argparse.Namespace, pool: Any) -> int:
     from pathlib import Path
 
     from service.config.scenario import apply_overrides
-    from service.experiments.execute import Interrupted, stop_on_signals
     from service.paper import run_paper, table_markdown, write_report
 
     base = apply_overrides({}, (args.set or []) + _telemetry_overrides(args))
@@ -262,13 +282,7 @@ def _cmd_paper(args: argparse.Namespace) -> int:
                 bar.write("  " + msg)
             bar.update(1)
 
-        try:
-            with stop_on_signals():
-                runs, traces = run_paper(workers=args.workers, base=base, progress=progress)
-        except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
-            code = exc.exit_code if isinstance(exc, Interrupted) else 130
-            print(f"\ncontiq paper: interrupted, no table written (exit {code})", file=sys.stderr)
-            return code
+        runs, traces = run_paper(workers=args.workers, base=base, progress=progress, pool=pool)
     if args.out:
         path = write_report(runs, traces, Path(args.out))
         if not args.json:
@@ -299,7 +313,29 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def _executor(args: argparse.Namespace) -> Any:
+def _started_pool(args: argparse.Namespace) -> Any:
+    """For the local executor: its process pool, started now with each worker importing what
+    a point needs, so that this process's own imports (the sweep's validation) overlap the
+    workers' (service.workers). None for Dask."""
+    if args.executor != "local" or args.dask is not None:
+        return None
+    from service.workers import new_pool, warm_pool
+
+    pool = new_pool(args.workers)
+    warm_pool(pool, args.workers)
+    return pool
+
+
+def _end_pool(pool: Any) -> None:
+    # After the executor closed it (a no-op then), or when the command failed before it had
+    # one (a malformed sweep file): no worker is left behind.
+    if pool is not None:
+        from service.workers import end_pool
+
+        end_pool(pool, now=True)
+
+
+def _executor(args: argparse.Namespace, pool: Any = None) -> Any:
     from service.experiments import make_executor
 
     if args.executor == "dask" and not args.scheduler:
@@ -313,14 +349,16 @@ def _executor(args: argparse.Namespace) -> Any:
             "points (--dask local starts a cluster of --workers workers)",
             file=sys.stderr,
         )
-    return make_executor(args.executor, args.workers, args.scheduler, args.dask)
+    return make_executor(args.executor, args.workers, args.scheduler, args.dask, pool)
 
 
 def _resume_command(args: argparse.Namespace, out: Any) -> str:
     """The ``contiq sweep`` command line that continues an interrupted sweep."""
     import shlex
 
-    cmd = ["contiq", "sweep", args.sweep, "--resume", "--out", str(out)]
+    # No folder yet (stopped before the sweep file was read): the default one, as before.
+    cmd = ["contiq", "sweep", args.sweep, "--resume"]
+    cmd += ["--out", str(out)] if out is not None else []
     if args.executor != "local":
         cmd += ["--executor", args.executor, "--scheduler", args.scheduler]
     elif args.dask not in (None, "local"):
@@ -334,33 +372,46 @@ def _resume_command(args: argparse.Namespace, out: Any) -> str:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
+    from service.workers import Interrupted, stop_on_signals
+
+    pool = None
+    out: list[Any] = [args.out]  # the sweep's folder, once known
+    try:
+        with stop_on_signals():  # from the workers' start on (see _cmd_paper)
+            pool = None if args.dry_run else _started_pool(args)
+            return _sweep(args, pool, out)
+    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
+        done = f"finished points are in {out[0]}" if out[0] else "no point had started"
+        print(f"\ninterrupted: {done}; continue with", flush=True)
+        print(f"  {_resume_command(args, out[0])}", flush=True)
+        return exc.exit_code if isinstance(exc, Interrupted) else 130
+    finally:
+        _end_pool(pool)
+
+
+def _sweep(args: argparse.Namespace, pool: Any, where: list[Any]) -> int:
     from pathlib import Path
 
     from service.experiments import load_sweep, run_sweep, write_report
-    from service.experiments.execute import Interrupted, stop_on_signals
 
     sweep = load_sweep(args.sweep)
     out = Path(args.out or f"out/sweeps/{sweep.name}")
+    where[0] = out
     print(f"contiq sweep {sweep.name}: {len(sweep.points)} points -> {out}", flush=True)
     if args.dry_run:
         for p in sweep.points:
             print(f"  {p.id}  seed {p.seed}  {json.dumps(p.values)}")
         return 0
-    ex = _executor(args)
+    ex = _executor(args, pool)
     try:
-        with stop_on_signals():
-            res = run_sweep(
-                sweep,
-                out,
-                executor=ex,
-                resume=args.resume,
-                retry_failed=args.retry_failed,
-                progress=sys.stderr,
-            )
-    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
-        print(f"\ninterrupted: finished points are in {out}; continue with", flush=True)
-        print(f"  {_resume_command(args, out)}", flush=True)
-        return exc.exit_code if isinstance(exc, Interrupted) else 130
+        res = run_sweep(
+            sweep,
+            out,
+            executor=ex,
+            resume=args.resume,
+            retry_failed=args.retry_failed,
+            progress=sys.stderr,
+        )
     finally:
         ex.close()
     print(f"  ran {res.ran}, skipped {res.skipped} already done, failed {res.failed}")
@@ -370,32 +421,45 @@ def _cmd_sweep(args: argparse.Namespace) -> int:
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:
+    from service.workers import Interrupted, stop_on_signals
+
+    pool = None
+    out: list[Any] = [args.out]  # the search's folder, once known
+    try:
+        with stop_on_signals():  # from the workers' start on (see _cmd_paper)
+            pool = _started_pool(args)
+            return _tune(args, pool, out)
+    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
+        done = f"the finished trials are in {out[0]}" if out[0] else "no trial had started"
+        print(f"\ninterrupted: {done}", flush=True)
+        return exc.exit_code if isinstance(exc, Interrupted) else 130
+    finally:
+        _end_pool(pool)
+
+
+def _tune(args: argparse.Namespace, pool: Any, where: list[Any]) -> int:
     import logging
     from pathlib import Path
 
     from service.experiments import load_sweep, run_tune, write_report
-    from service.experiments.execute import Interrupted, stop_on_signals
 
     logging.getLogger("optuna").setLevel(logging.WARNING)
     sweep = load_sweep(args.sweep, search=True)
     out = Path(args.out or f"out/tune/{sweep.name}")
+    where[0] = out
     print(f"contiq tune {sweep.name}: {args.trials} trials -> {out}", flush=True)
-    ex = _executor(args)
+    ex = _executor(args, pool)
     try:
-        with stop_on_signals():
-            res = run_tune(
-                sweep,
-                out,
-                args.trials,
-                executor=ex,
-                workers=args.workers,
-                sampler=args.sampler,
-                seed=args.seed,
-                progress=sys.stderr,
-            )
-    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
-        print(f"\ninterrupted: the finished trials are in {out}", flush=True)
-        return exc.exit_code if isinstance(exc, Interrupted) else 130
+        res = run_tune(
+            sweep,
+            out,
+            args.trials,
+            executor=ex,
+            workers=args.workers,
+            sampler=args.sampler,
+            seed=args.seed,
+            progress=sys.stderr,
+        )
     finally:
         ex.close()
     print(f"  {res.complete} complete, {res.failed} failed trials; Pareto front:")
@@ -472,8 +536,8 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     """Serve the simulator as a motor board (UDP) and a Polaris Vega (TCP) on the wall clock."""
     from service.config.build import build_emulator
     from service.config.load import load_scenario, scenario_from_dict
-    from service.experiments.execute import stop_on_signals
     from service.rt import GcTimer, emulator_realtime
+    from service.workers import stop_on_signals
 
     sc = load_scenario(args.scenario, args.set or []) if args.scenario else scenario_from_dict({})
     emu = build_emulator(sc, args.host, args.board_port, args.vega_port)
@@ -700,10 +764,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return int(args.func(args))
-    except (LinkError, CalibrationError, RegistrationError) as exc:  # a device that fails
-        print(f"contiq: device error: {exc}", file=sys.stderr)
-        return EXIT_DEVICE
+        try:
+            return int(args.func(args))
+        except Exception as exc:
+            if isinstance(exc, _device_errors()):  # a device that fails
+                print(f"contiq: device error: {exc}", file=sys.stderr)
+                return EXIT_DEVICE
+            raise
     except _INPUT_OS_ERRORS as exc:  # a file named in the scenario or on the command line
         print(f"contiq: error: {exc}", file=sys.stderr)
         return EXIT_INVALID_INPUT
@@ -716,6 +783,16 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 _INPUT_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)
+
+
+def _device_errors() -> tuple[type[BaseException], ...]:
+    """The errors of a device that fails (imported when one is raised: a command that can
+    raise them has imported their modules already)."""
+    from drivers.interfaces import LinkError
+    from service.control.calibration import CalibrationError
+    from service.control.registration import RegistrationError
+
+    return (LinkError, CalibrationError, RegistrationError)
 
 
 if __name__ == "__main__":

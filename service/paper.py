@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable
-from concurrent.futures import as_completed
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -18,9 +18,9 @@ import numpy as np
 
 from service.config.load import scenario_from_dict
 from service.config.scenario import Scenario
-from service.experiments.execute import end_pool, new_pool
 from service.runner import RunResult, run_scenario
 from service.telemetry import case_rrd_path
+from service.workers import end_pool, new_pool
 
 # The paper's Table (§IV.C): mean and max error in mm.
 PAPER_RESULTS: dict[tuple[str, int], tuple[float, float]] = {
@@ -106,10 +106,14 @@ def run_paper(
     workers: int = 2,
     base: dict[str, Any] | None = None,
     progress: Callable[[str], None] | None = None,
+    pool: ProcessPoolExecutor | None = None,
 ) -> tuple[list[dict[str, Any]], list[Any]]:
-    """Run the eight cases (in a process pool of ``workers``); summaries and traces."""
+    """Run the eight cases (in a process pool of ``workers``: ``pool`` if one was started
+    already, ended here as a pool of its own); summaries and traces."""
     jobs = [(c, loop, load, base) for c, loop, load in CASES]
     if workers <= 1:
+        if pool is not None:
+            end_pool(pool, now=True)
         out = []
         for j in jobs:
             out.append(_run_case(j))
@@ -120,7 +124,8 @@ def run_paper(
     # The sweeps' pool: spawned workers that ignore ^C and die with their driver; an
     # interruption (^C, or SIGTERM under stop_on_signals) terminates them instead of waiting
     # for the cases they run.
-    pool = new_pool(workers)
+    if pool is None:
+        pool = new_pool(workers)
     finished = False
     try:
         # Longest first: our law's 2 ms cases take about 1.6× the paper's 20 ms ones, and

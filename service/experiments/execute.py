@@ -14,18 +14,13 @@ retries work lost with a worker and reports a task that keeps killing workers).
 from __future__ import annotations
 
 import json
-import multiprocessing
-import os
-import signal
 import socket
 import sys
-import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -36,6 +31,7 @@ from service.config.scenario import Scenario
 from service.experiments.spec import Point, Sweep, SweepError, Validator, default_validator
 from service.experiments.store import PointRecord, ResultStore
 from service.provenance import git_describe, provenance, utc_now, version_info
+from service.workers import end_pool, new_pool
 
 RunFn = Callable[[Scenario], dict[str, Any]]
 
@@ -172,95 +168,6 @@ class Executor(Protocol):
     def close(self) -> None: ...
 
 
-class Interrupted(KeyboardInterrupt):
-    """A stop asked for by a signal (SIGINT or SIGTERM) while :func:`stop_on_signals` is on.
-
-    A ``KeyboardInterrupt`` so that code written for ^C treats SIGTERM the same way.
-    """
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-    @property
-    def exit_code(self) -> int:
-        """The shell's convention for a process ended by a signal: 128 + its number."""
-        return 128 + self.signum
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[None]:
-    """Within: SIGINT and SIGTERM raise :class:`Interrupted` in the main thread.
-
-    SIGTERM's default action ends this process at once, before any ``finally`` could stop the
-    pool, and leaves the workers (and multiprocessing's resource tracker, which lives as long
-    as they hold its pipe) running. As an exception it unwinds through the executor, which
-    terminates its workers. Repeated signals are ignored while that cleanup runs (it is
-    bounded: terminate, join with a timeout, kill); the previous handlers come back on exit.
-    """
-    if threading.current_thread() is not threading.main_thread():
-        yield  # only the main thread may set handlers; the caller stops its pool itself
-        return
-    signums = (signal.SIGINT, signal.SIGTERM)
-    raised = False
-
-    def handler(signum: int, frame: object) -> None:
-        nonlocal raised
-        if not raised:
-            raised = True
-            raise Interrupted(signum)
-
-    previous = {s: signal.signal(s, handler) for s in signums}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-
-def _exit_with_parent(parent_pid: int) -> None:
-    # Reparenting means the driver is gone (even by SIGKILL, which no handler sees): a worker
-    # left behind would otherwise wait on the task queue forever.
-    while os.getppid() == parent_pid:
-        time.sleep(0.5)
-    os._exit(1)
-
-
-def _worker_init(parent_pid: int) -> None:
-    # A ^C at the terminal reaches the whole process group: the driver decides what it means
-    # (it stops the pool); a worker raising KeyboardInterrupt mid-point would only muddle it.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    threading.Thread(target=_exit_with_parent, args=(parent_pid,), daemon=True).start()
-
-
-def new_pool(workers: int) -> ProcessPoolExecutor:
-    # Spawned, not forked: no inherited threads (numba, the telemetry sink) in the workers.
-    return ProcessPoolExecutor(
-        workers,
-        mp_context=multiprocessing.get_context("spawn"),
-        initializer=_worker_init,
-        initargs=(os.getpid(),),
-    )
-
-
-def end_pool(pool: ProcessPoolExecutor, *, now: bool) -> None:
-    """Shut ``pool`` down; ``now``: terminate its workers first instead of waiting for the
-    points they run (an interrupted sweep). No worker process is left either way."""
-    procs: list[multiprocessing.process.BaseProcess] = []
-    if now:
-        # ProcessPoolExecutor gets terminate_workers() in Python 3.14; before, its process
-        # table is the only handle on the workers.
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        for proc in procs:
-            proc.terminate()
-    pool.shutdown(wait=True, cancel_futures=True)
-    for proc in procs:
-        proc.join(5.0)
-        if proc.is_alive():
-            proc.kill()
-            proc.join(5.0)
-
-
 class LocalExecutor:
     """A pool of ``workers`` processes on this machine (spawned: no inherited threads).
 
@@ -269,11 +176,14 @@ class LocalExecutor:
     exits by itself.
     """
 
-    def __init__(self, workers: int = 1) -> None:
+    def __init__(self, workers: int = 1, pool: ProcessPoolExecutor | None = None) -> None:
+        """``pool``: one already started (``service.workers.new_pool`` and ``warm_pool``,
+        for a command that starts its workers before its own imports); it is used first,
+        and ended by :meth:`close` as a pool of its own would be."""
         if workers < 1:
             raise ValueError(f"workers must be >= 1, got {workers}")
         self.workers = workers
-        self._pool: ProcessPoolExecutor | None = None
+        self._pool: ProcessPoolExecutor | None = pool
 
     def _get_pool(self) -> ProcessPoolExecutor:
         if self._pool is None:
@@ -407,10 +317,17 @@ class DaskExecutor:
 
 
 def make_executor(
-    kind: str, workers: int = 1, scheduler: str | None = None, dask: str | None = None
+    kind: str,
+    workers: int = 1,
+    scheduler: str | None = None,
+    dask: str | None = None,
+    pool: ProcessPoolExecutor | None = None,
 ) -> Executor:
     """``dask``: ``"local"`` (a LocalCluster of ``workers`` processes) or a scheduler address,
-    instead of ``kind="dask"`` with ``scheduler``."""
+    instead of ``kind="dask"`` with ``scheduler``. ``pool``: a started local pool for the
+    local executor (see :class:`LocalExecutor`); refused with Dask."""
+    if pool is not None and (kind != "local" or dask is not None):
+        raise ValueError("a started process pool is for the local executor only")
     if dask is not None:
         if kind != "local" or scheduler:
             raise ValueError("--dask replaces --executor dask --scheduler: give one of them")
@@ -422,7 +339,7 @@ def make_executor(
             )
         return DaskExecutor(dask)
     if kind == "local":
-        return LocalExecutor(workers)
+        return LocalExecutor(workers, pool)
     if kind == "dask":
         return DaskExecutor(scheduler)
     raise ValueError(f"executor must be 'local' or 'dask', got {kind!r}")
