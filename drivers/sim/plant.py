@@ -542,6 +542,25 @@ def slider_loads_kernel(
         yF[j] = yb[j]
 
 
+def _warm_blas() -> None:
+    # The first call of a kernel that calls BLAS sets BLAS up once (numba through scipy's):
+    # 15 ms in a real-time process (service.control.kernels._warm_blas says more). The
+    # plant steps inside the board emulator's loop: done at import, not in its first step.
+    z1, z3 = np.zeros(1), np.zeros(3)
+    glide_kernel(
+        np.zeros(6), np.zeros(4), 0.0, z3, np.zeros((3, 5)), True, z1, np.zeros((1, 5)), True,
+        1.0, 1.0, 1.0, np.zeros((1, 3)), np.zeros((2, 1)), z1, np.eye(2), np.zeros(3),
+        np.zeros(1), np.zeros(1),
+    )  # fmt: skip
+    slider_loads_kernel(
+        np.zeros((4, 1)), z1, np.zeros(4), np.zeros(4), np.zeros(6), np.zeros(4),
+        np.zeros(4), np.zeros(4), np.zeros(4), np.zeros(4),
+    )  # fmt: skip
+
+
+_warm_blas()
+
+
 def _rot_z(phi: float) -> Array:
     c, s = math.cos(phi), math.sin(phi)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
