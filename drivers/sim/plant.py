@@ -271,6 +271,38 @@ _STATIC_SIG = (
 )  # fmt: skip
 
 
+@njit(cache=True)
+def _loads_about(
+    E: Array, P: Array, F: Array, k_from: int, x0: float, x1: float, x2: float, sums: Array
+) -> None:
+    """The resultant (sums[0:3], N) and the moment about x (sums[3:6], N·mm) of the loads
+    of sub-arcs ≥ ``k_from``: the sub-arc ends' first, then the stations', row after row
+    (NumPy's reduction order of the reference; p - 0 is p exactly, so the stem's moment
+    about the origin takes the same path)."""
+    n = E.shape[0]
+    first = True
+    for which in range(2):
+        pts = E if which == 0 else P
+        for k in range(k_from, n):
+            d0 = pts[k, 0] - x0
+            d1 = pts[k, 1] - x1
+            d2 = pts[k, 2] - x2
+            f0, f1, f2 = F[k, which, 0], F[k, which, 1], F[k, which, 2]
+            m0 = d1 * f2 - d2 * f1
+            m1 = d2 * f0 - d0 * f2
+            m2 = d0 * f1 - d1 * f0
+            if first:
+                sums[0], sums[1], sums[2], sums[3], sums[4], sums[5] = f0, f1, f2, m0, m1, m2
+                first = False
+            else:
+                sums[0] += f0
+                sums[1] += f1
+                sums[2] += f2
+                sums[3] += m0
+                sums[4] += m1
+                sums[5] += m2
+
+
 @njit(_STATIC_SIG, cache=True)
 def static_transforms_kernel(
     E: Array,
@@ -299,6 +331,7 @@ def static_transforms_kernel(
     the caller, as Python does), so the same bits (tests/drivers/test_sim_fastpaths.py)."""
     n = E.shape[0]
     count = 0
+    sums = np.empty(6)
     any_force = False
     for k in range(n):
         for j in range(2):
@@ -314,28 +347,8 @@ def static_transforms_kernel(
             kmid = k0 + K // 2
             x0, x1, x2 = E[kmid - 1, 0], E[kmid - 1, 1], E[kmid - 1, 2]
             a0, a1, a2 = R1[kmid - 1, 0, 2], R1[kmid - 1, 1, 2], R1[kmid - 1, 2, 2]
-            s0 = 0.0
-            s1 = 0.0
-            s2 = 0.0
-            first = True
-            for which in range(2):
-                pts = E if which == 0 else P
-                for k in range(kmid, n):
-                    d0 = pts[k, 0] - x0
-                    d1 = pts[k, 1] - x1
-                    d2 = pts[k, 2] - x2
-                    f0, f1, f2 = F[k, which, 0], F[k, which, 1], F[k, which, 2]
-                    m0 = d1 * f2 - d2 * f1
-                    m1 = d2 * f0 - d0 * f2
-                    m2 = d0 * f1 - d1 * f0
-                    if first:
-                        s0, s1, s2 = m0, m1, m2
-                        first = False
-                    else:
-                        s0 += m0
-                        s1 += m1
-                        s2 += m2
-            moment = a0 * s0 + a1 * s1 + a2 * s2
+            _loads_about(E, P, F, kmid, x0, x1, x2, sums)
+            moment = a0 * sums[3] + a1 * sums[4] + a2 * sums[5]
             q = moment / kt
             c[count, 0], c[count, 1], c[count, 2] = x0, x1, x2
             _rotation_into(a0 * q, a1 * q, a2 * q, R[count])
@@ -343,31 +356,8 @@ def static_transforms_kernel(
             kmin[count] = kmid
             count += 1
     if stem:
-        t0 = 0.0
-        t1 = 0.0
-        t2 = 0.0
-        M0 = 0.0
-        M1 = 0.0
-        M2 = 0.0
-        first = True
-        for which in range(2):
-            pts = E if which == 0 else P
-            for k in range(n):
-                p0, p1, p2 = pts[k, 0], pts[k, 1], pts[k, 2]
-                f0, f1, f2 = F[k, which, 0], F[k, which, 1], F[k, which, 2]
-                m0 = p1 * f2 - p2 * f1
-                m1 = p2 * f0 - p0 * f2
-                m2 = p0 * f1 - p1 * f0
-                if first:
-                    t0, t1, t2, M0, M1, M2 = f0, f1, f2, m0, m1, m2
-                    first = False
-                else:
-                    t0 += f0
-                    t1 += f1
-                    t2 += f2
-                    M0 += m0
-                    M1 += m1
-                    M2 += m2
+        _loads_about(E, P, F, 0, 0.0, 0.0, 0.0, sums)
+        t0, t1, M0, M1, M2 = sums[0], sums[1], sums[3], sums[4], sums[5]
         c[count, 0], c[count, 1], c[count, 2] = 0.0, 0.0, 0.0
         u[count, 0] = t0 * L3 / (3 * EI) + M1 * L2 / (2 * EI)
         u[count, 1] = t1 * L3 / (3 * EI) - M0 * L2 / (2 * EI)
@@ -788,12 +778,10 @@ class Plant:
         s = np.asarray(out, dtype=float)[2:6] + self.geo.slider_zero_mm
         return self.k_axial * (self.P.dot(s) - self._G.dot(np.reshape(w, -1)))
 
-    def _push_slider_loads(self, out: list[float]) -> None:
-        self.transmission.set_slider_loads(self._slider_force(out), self._Ks)
-
-    def _push_slider_loads_now(self) -> None:
-        """:meth:`_push_slider_loads` at the transmission's outputs now, compiled
-        (:func:`slider_loads_kernel`, the same bits)."""
+    def _push_slider_loads(self) -> None:
+        """The rods' loads on the sliders at the transmission's outputs now, given to it:
+        ``set_slider_loads(_slider_force(out), Ks)``, compiled (:func:`slider_loads_kernel`,
+        the same bits)."""
         F, K, yF, yb = self._slider_views
         slider_loads_kernel(
             self._PtKG, self.w_eq, self._PtKP_a, self._zero_a, self.transmission._out,
@@ -811,7 +799,7 @@ class Plant:
         tr = self.transmission
         for _ in range(30):
             before = tr.carriage
-            self._push_slider_loads(tr.output_list())
+            self._push_slider_loads()
             tr.settle_carriages()
             self.w_eq = self.predict(tr.output_list())
             if float(np.max(np.abs(tr.carriage - before))) < 1e-9:
@@ -1078,7 +1066,7 @@ class Plant:
             return
         tr = self.transmission
         if self._slider_loads:
-            self._push_slider_loads_now()
+            self._push_slider_loads()
         tr.step(dt_s)
         self.t_s += dt_s
         self._pose = None
@@ -1237,10 +1225,6 @@ class Plant:
             # |dw|_∞ ≤ |dw|₂: the dot product settles the common case at a third of the cost.
             return False
         return float(np.abs(dw).max()) > self.params.tip_linearisation_rad
-
-    def _tip_chain(self, w: Array, observer: bool = False) -> Array:
-        p0, J, dw = self.tip_terms(w, observer)
-        return (p0 if dw is None else p0 + J.dot(dw)) + self._corr
 
     def tip_world(
         self, p0: Array, J: Array, dw: Array | None, corr: Array, phi_rad: float, d_mm: float

@@ -537,8 +537,8 @@ def test_compiled_world_tip_is_world_point_of_the_linear_tip_to_the_bit() -> Non
 
 
 def test_compiled_slider_loads_are_the_python_ones_to_the_bit() -> None:
-    """The rods' loads on the sliders written by slider_loads_kernel against
-    set_slider_loads(_slider_force(out), Ks), along a loaded motion."""
+    """The rods' loads on the sliders written by slider_loads_kernel (Plant._push_slider_loads)
+    against set_slider_loads(_slider_force(out), Ks), along a loaded motion."""
     a, b = (SimulatedRobot(NOMINAL, PlantParams(tip_load_g=100.0), seed=9) for _ in range(2))
     n = 120
     for i in range(n):
@@ -546,8 +546,8 @@ def test_compiled_slider_loads_are_the_python_ones_to_the_bit() -> None:
             _drive(robot, i, n)
         pa, pb = a.plant, b.plant
         assert np.array_equal(pa.w_eq, pb.w_eq) and np.array_equal(pa._Ks_a, pb._Ks)
-        pa._push_slider_loads_now()
-        pb._push_slider_loads(pb.transmission.output_list())
+        pa._push_slider_loads()
+        pb.transmission.set_slider_loads(pb._slider_force(pb.transmission.output_list()), pb._Ks)
         assert _bits_of(pa.transmission._st) == _bits_of(pb.transmission._st)
         assert np.abs(pa.transmission._F).max() > 0.0
 
