@@ -9,7 +9,7 @@ import itertools
 import json
 import math
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
 import numpy as np
@@ -241,24 +241,43 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return code
 
 
-def _cmd_paper(args: argparse.Namespace) -> int:
-    from service.workers import Interrupted, new_pool, stop_on_signals, warm_pool
+def _with_workers(
+    start: Callable[[], Any], body: Callable[[Any], int], interrupted: Callable[[int], None]
+) -> int:
+    """``body(pool)`` with the pool ``start()`` returns (or None), in one scope for the signals
+    from the workers' start on: SIGTERM's default action would end this process before any
+    cleanup (service.workers.stop_on_signals). An interruption says so through
+    ``interrupted(exit code)`` and returns 128 + the signal (130 for ^C); no worker is left
+    either way."""
+    from service.workers import Interrupted, stop_on_signals
 
     pool = None
     try:
-        # One scope for the signals from the workers' start on: SIGTERM's default action would
-        # end this process before any cleanup (service.workers.stop_on_signals).
         with stop_on_signals():
-            if args.workers > 1:
-                pool = new_pool(args.workers)
-                warm_pool(pool, args.workers, ("service.paper",))
-            return _paper(args, pool)
+            pool = start()
+            return body(pool)
     except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
         code = exc.exit_code if isinstance(exc, Interrupted) else 130
-        print(f"\ncontiq paper: interrupted, no table written (exit {code})", file=sys.stderr)
+        interrupted(code)
         return code
     finally:
         _end_pool(pool)
+
+
+def _cmd_paper(args: argparse.Namespace) -> int:
+    def start() -> Any:
+        if args.workers <= 1:
+            return None
+        from service.workers import new_pool, warm_pool
+
+        pool = new_pool(args.workers)
+        warm_pool(pool, args.workers, ("service.paper",))
+        return pool
+
+    def interrupted(code: int) -> None:
+        print(f"\ncontiq paper: interrupted, no table written (exit {code})", file=sys.stderr)
+
+    return _with_workers(start, lambda pool: _paper(args, pool), interrupted)
 
 
 def _paper(args: argparse.Namespace, pool: Any) -> int:
@@ -372,21 +391,18 @@ def _resume_command(args: argparse.Namespace, out: Any) -> str:
 
 
 def _cmd_sweep(args: argparse.Namespace) -> int:
-    from service.workers import Interrupted, stop_on_signals
-
-    pool = None
     out: list[Any] = [args.out]  # the sweep's folder, once known
-    try:
-        with stop_on_signals():  # from the workers' start on (see _cmd_paper)
-            pool = None if args.dry_run else _started_pool(args)
-            return _sweep(args, pool, out)
-    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
+
+    def interrupted(code: int) -> None:
         done = f"finished points are in {out[0]}" if out[0] else "no point had started"
         print(f"\ninterrupted: {done}; continue with", flush=True)
         print(f"  {_resume_command(args, out[0])}", flush=True)
-        return exc.exit_code if isinstance(exc, Interrupted) else 130
-    finally:
-        _end_pool(pool)
+
+    return _with_workers(
+        lambda: None if args.dry_run else _started_pool(args),
+        lambda pool: _sweep(args, pool, out),
+        interrupted,
+    )
 
 
 def _sweep(args: argparse.Namespace, pool: Any, where: list[Any]) -> int:
@@ -421,20 +437,15 @@ def _sweep(args: argparse.Namespace, pool: Any, where: list[Any]) -> int:
 
 
 def _cmd_tune(args: argparse.Namespace) -> int:
-    from service.workers import Interrupted, stop_on_signals
-
-    pool = None
     out: list[Any] = [args.out]  # the search's folder, once known
-    try:
-        with stop_on_signals():  # from the workers' start on (see _cmd_paper)
-            pool = _started_pool(args)
-            return _tune(args, pool, out)
-    except KeyboardInterrupt as exc:  # ^C, or Interrupted by SIGINT/SIGTERM
+
+    def interrupted(code: int) -> None:
         done = f"the finished trials are in {out[0]}" if out[0] else "no trial had started"
         print(f"\ninterrupted: {done}", flush=True)
-        return exc.exit_code if isinstance(exc, Interrupted) else 130
-    finally:
-        _end_pool(pool)
+
+    return _with_workers(
+        lambda: _started_pool(args), lambda pool: _tune(args, pool, out), interrupted
+    )
 
 
 def _tune(args: argparse.Namespace, pool: Any, where: list[Any]) -> int:
