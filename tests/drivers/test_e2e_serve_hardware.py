@@ -14,6 +14,7 @@ import os
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -22,6 +23,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 pytest.importorskip("ndicapy")
@@ -30,6 +32,8 @@ from service.api.client import ApiError, Client
 
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "test-token-0123456789abcdef"
+# Linux's SO_TIMESTAMPNS (not exported by the socket module): kernel receive times.
+_SO_TIMESTAMPNS = 35
 
 # A 10 ms cycle: the board's watchdog (3 declared periods) must not trip on the pauses of a
 # loaded 2-core test machine; overruns are counted but fault only when a whole window
@@ -65,6 +69,12 @@ class CountingRelay:
         self.address = self.front.getsockname()
         self.host: tuple[str, int] | None = None
         self.from_host = 0
+        # The host's datagrams as the kernel stamped their arrival and as this thread read
+        # them (s, wall clock): the board's watchdog sees the reads, so gaps there that
+        # are not in the arrivals say that the relay (this process) was held off.
+        self.arrivals: list[float] = []
+        self.reads: list[float] = []
+        self.front.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -75,11 +85,12 @@ class CountingRelay:
             ready, _, _ = select.select([self.front, self.back], [], [], 0.05)
             for sock in ready:
                 try:
-                    data, addr = sock.recvfrom(65536)
+                    data, anc, _flags, addr = sock.recvmsg(65536, socket.CMSG_SPACE(16))
                 except OSError:
                     continue
                 try:
                     if sock is self.front:
+                        self._gaps(anc)
                         self.host = addr
                         with self._lock:
                             self.from_host += 1
@@ -88,6 +99,30 @@ class CountingRelay:
                         self.front.sendto(data, self.host)
                 except OSError:
                     pass  # the board is down: the datagram is lost, as on a real LAN
+
+    def _gaps(self, anc: list[tuple[int, int, bytes]]) -> None:
+        read_s = time.time()
+        arrival_s = read_s
+        for level, kind, payload in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
+                sec, nsec = struct.unpack("qq", payload[:16])
+                arrival_s = sec + nsec * 1e-9
+        self.arrivals.append(arrival_s)
+        self.reads.append(read_s)
+
+    def worst_gaps_ms(self, n: int = 3) -> dict[str, list[tuple[float, float]]]:
+        """The ``n`` longest gaps between the host's datagrams, as (gap ms, s since the
+        first datagram) for their arrivals and for the relay's reads."""
+        out: dict[str, list[tuple[float, float]]] = {}
+        for name, ts in (("arrival", self.arrivals[:]), ("read", self.reads[:])):
+            t = np.asarray(ts)
+            if t.size < 2:
+                out[name] = []
+                continue
+            g = np.diff(t)
+            top = np.argsort(g)[::-1][:n]
+            out[name] = [(round(g[i] * 1e3, 1), round(t[i + 1] - t[0], 2)) for i in top]
+        return out
 
     def count(self) -> int:
         with self._lock:
@@ -134,11 +169,35 @@ def test_serve_drives_the_hardware_faults_on_link_loss_and_recovers_on_command(
     pytest.fail(f"every one of {ATTEMPTS} attempts met a timing fault before the kill")
 
 
-def _check_no_timing_fault(c: Client) -> None:
+def _check_no_timing_fault(
+    c: Client, emu: subprocess.Popen[str], ends: dict[str, Any], relay: CountingRelay
+) -> None:
     st = c.operating_state()
     reason = st.get("fault_reason") or ""
     if st["state"] == "FAULT" and any(k in reason for k in TIMING_FAULTS):
-        raise TimingFault(reason)
+        raise TimingFault(f"{reason} ({_timing_report(c, emu, ends, relay)})")
+
+
+def _timing_report(
+    c: Client, emu: subprocess.Popen[str], ends: dict[str, Any], relay: CountingRelay
+) -> str:
+    """Who was held off: the host's loop (its gaps), this process's relay (its reads
+    against the arrivals), the emulator (its figures at exit); and what each was granted."""
+    stats = c.stats()
+    keys = ("gap_us", "worst_recent_gaps", "late_cycles", "skipped_cycles", "realtime")
+    host = {k: stats.get(k) for k in keys}
+    emu.send_signal(signal.SIGTERM)
+    try:
+        out, _ = emu.communicate(timeout=10)
+    except subprocess.TimeoutExpired:
+        emu.kill()
+        out, _ = emu.communicate()
+    emulator = out.strip().splitlines()[-1] if out.strip() else "(no figures)"
+    return (
+        f"host: {json.dumps(host)}; relay: {json.dumps(relay.worst_gaps_ms())}; "
+        f"emulator: realtime {json.dumps(ends.get('realtime'))}, at exit {emulator}; "
+        f"load average {os.getloadavg()}"
+    )
 
 
 def _attempt(tmp_path: Path) -> None:
@@ -181,7 +240,7 @@ def _attempt(tmp_path: Path) -> None:
         try:
             c.enable(timeout_s=10.0)
         except ApiError:
-            _check_no_timing_fault(c)
+            _check_no_timing_fault(c, emu, ends, relay)
             raise
         motion = c.move_cp(kind="cube", edge_mm=10.0, limits={"v_max_mm_s": 10.0})
         frames = []
@@ -189,7 +248,7 @@ def _attempt(tmp_path: Path) -> None:
             frames.append(msg)
             if len(frames) >= 20:
                 break
-        _check_no_timing_fault(c)
+        _check_no_timing_fault(c, emu, ends, relay)
         assert motion.status()["status"] == "active", motion.status()
         assert c.operating_state()["state"] == "ENABLED"
         moved = c.measured_cp()
