@@ -550,8 +550,11 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     from service.rt import GcTimer, emulator_realtime
     from service.workers import stop_on_signals
 
+    wd = args.watchdog_ms
+    if wd is not None and not (math.isfinite(wd) and 0.1 <= wd <= 10_000.0):
+        raise ValueError(f"--watchdog-ms must be in [0.1, 10000] ms, got {wd!r}")
     sc = load_scenario(args.scenario, args.set or []) if args.scenario else scenario_from_dict({})
-    emu = build_emulator(sc, args.host, args.board_port, args.vega_port)
+    emu = build_emulator(sc, args.host, args.board_port, args.vega_port, args.watchdog_ms)
     grants = emulator_realtime() if args.realtime else ["real time: not asked (--no-realtime)"]
     # The start-up heap (modules, the simulator, ~140 000 objects) out of every collection,
     # before the threads start: a full collection over it would hold the interpreter lock,
@@ -567,7 +570,12 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         with stop_on_signals():
             emu.start()  # its threads (plant stepper, board, Vega) inherit what was granted
             ends = emu.endpoints
-            hello = {"board": ends.board, "tracker": ends.vega, "seed": sc.seed}
+            hello = {
+                "board": ends.board,
+                "tracker": ends.vega,
+                "seed": sc.seed,
+                "watchdog_ms": round(emu.core.params.watchdog_s * 1e3, 6),
+            }
             print(json.dumps({**hello, "realtime": grants}), flush=True)
             emu.serve(args.duration_s if args.duration_s is not None else float("inf"))
     except KeyboardInterrupt:
@@ -725,6 +733,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vega-port", type=int, default=8765, help="NDI TCP port (0: any free)")
     p.add_argument("--board-port", type=int, default=8766, help="board UDP port (0: any free)")
     p.add_argument("--duration-s", type=float, help="stop after this long (default: until ^C)")
+    p.add_argument(
+        "--watchdog-ms",
+        type=float,
+        help="the board's watchdog (ms; default: the scenario's hardware.board_watchdog_ms, "
+        "else 20; never shorter than 2 of the host's declared periods)",
+    )
     p.add_argument(
         "--no-realtime",
         dest="realtime",

@@ -931,13 +931,20 @@ def build_loop(
 
 
 def build_emulator(
-    sc: Scenario, host: str = "127.0.0.1", board_port: int = 0, vega_port: int = 8765
+    sc: Scenario,
+    host: str = "127.0.0.1",
+    board_port: int = 0,
+    vega_port: int = 8765,
+    watchdog_ms: float | None = None,
 ) -> Any:
     """The simulated robot of ``sc`` (same seed, plant, tracker model and start pose as
-    ``contiq run``) on the wall clock, served as a motor board and a Polaris Vega."""
+    ``contiq run``) on the wall clock, served as a motor board and a Polaris Vega.
+    ``watchdog_ms`` the board's watchdog (ms; default :func:`board_watchdog_ms`), checked
+    by :class:`~drivers.board.BoardParams` (ValueError naming ``board.watchdog_s``)."""
     params, robot, _ = simulated_robot(sc)
+    ms = board_watchdog_ms(sc) if watchdog_ms is None else float(watchdog_ms)
+    board = board_params_for(params, ms * 1e-3)
     runner = RealtimeRunner(robot, rate_hz=500.0)
-    board = board_params_for(params, board_watchdog_ms(sc) * 1e-3)
     return HardwareEmulator(robot, runner, board, host, board_port, vega_port)
 
 

@@ -11,19 +11,14 @@ from __future__ import annotations
 
 import json
 import os
-import select
 import signal
-import socket
-import struct
 import subprocess
 import sys
-import threading
 import time
 import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 
 pytest.importorskip("ndicapy")
@@ -32,12 +27,13 @@ from service.api.client import ApiError, Client
 
 ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "test-token-0123456789abcdef"
-# Linux's SO_TIMESTAMPNS (not exported by the socket module): kernel receive times.
-_SO_TIMESTAMPNS = 35
 
-# A 10 ms cycle: the board's watchdog (3 declared periods) must not trip on the pauses of a
-# loaded 2-core test machine; overruns are counted but fault only when a whole window
-# overruns.
+# A 10 ms cycle and a board watchdog of 6 periods: neither may trip on the pauses of a
+# loaded 2-core test machine, which are not what this test is about (the link's loss is).
+# At the product's default 20 ms (2 periods here) one cycle held off by 10 ms more tripped
+# it: in CI the loop process (SCHED_FIFO, a CPU of its own) once went 32 ms between two
+# cycles. Overruns are counted but fault only when a whole window overruns.
+WATCHDOG_MS = 60.0
 SCENARIO = """
 version = 1
 name = "e2e-serve-hardware"
@@ -52,92 +48,67 @@ period_ms = 10.0
 overrun_window = 50
 overrun_fault_count = 50
 """
+HARDWARE = """
+[hardware]
+board = "udp://127.0.0.1:{board_port}"
+tracker = "ndi://127.0.0.1:{vega_port}"
+rom = "{rom}"
+board_watchdog_ms = {watchdog_ms}
+"""
 
 pytestmark = pytest.mark.wallclock
 
 
 class CountingRelay:
-    """UDP between the service (front) and the board (back): forwards both ways and counts
-    the host's datagrams. It outlives the board behind it (a dead port is not an error)."""
+    """UDP between the service (front) and the board (back), in a process of its own
+    (udp_relay.py says why): forwards both ways and counts the host's datagrams. It
+    outlives the board behind it (a dead port is not an error)."""
 
     def __init__(self, board: tuple[str, int]) -> None:
-        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.front.bind(("127.0.0.1", 0))
-        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.back.bind(("127.0.0.1", 0))
-        self.board = board
-        self.address = self.front.getsockname()
-        self.host: tuple[str, int] | None = None
-        self.from_host = 0
-        # The host's datagrams as the kernel stamped their arrival and as this thread read
-        # them (s, wall clock): the board's watchdog sees the reads, so gaps there that
-        # are not in the arrivals say that the relay (this process) was held off.
-        self.arrivals: list[float] = []
-        self.reads: list[float] = []
-        self.front.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-        self._lock = threading.Lock()
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        cmd = [sys.executable, str(Path(__file__).with_name("udp_relay.py")), *map(str, board)]
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        hello = json.loads(self._line())
+        self.address = ("127.0.0.1", int(hello["port"]))
+        self.realtime = str(hello["realtime"])
 
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            ready, _, _ = select.select([self.front, self.back], [], [], 0.05)
-            for sock in ready:
-                try:
-                    data, anc, _flags, addr = sock.recvmsg(65536, socket.CMSG_SPACE(16))
-                except OSError:
-                    continue
-                try:
-                    if sock is self.front:
-                        self._gaps(anc)
-                        self.host = addr
-                        with self._lock:
-                            self.from_host += 1
-                        self.back.sendto(data, self.board)
-                    elif self.host is not None:
-                        self.front.sendto(data, self.host)
-                except OSError:
-                    pass  # the board is down: the datagram is lost, as on a real LAN
+    def _line(self) -> str:
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        assert line, f"the relay ended (exit code {self.proc.poll()})"
+        return line
 
-    def _gaps(self, anc: list[tuple[int, int, bytes]]) -> None:
-        read_s = time.time()
-        arrival_s = read_s
-        for level, kind, payload in anc:
-            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(payload) >= 16:
-                sec, nsec = struct.unpack("qq", payload[:16])
-                arrival_s = sec + nsec * 1e-9
-        self.arrivals.append(arrival_s)
-        self.reads.append(read_s)
-
-    def worst_gaps_ms(self, n: int = 3) -> dict[str, list[tuple[float, float]]]:
-        """The ``n`` longest gaps between the host's datagrams, as (gap ms, s since the
-        first datagram) for their arrivals and for the relay's reads."""
-        out: dict[str, list[tuple[float, float]]] = {}
-        for name, ts in (("arrival", self.arrivals[:]), ("read", self.reads[:])):
-            t = np.asarray(ts)
-            if t.size < 2:
-                out[name] = []
-                continue
-            g = np.diff(t)
-            top = np.argsort(g)[::-1][:n]
-            out[name] = [(round(g[i] * 1e3, 1), round(t[i + 1] - t[0], 2)) for i in top]
-        return out
+    def _ask(self, what: str) -> str:
+        assert self.proc.stdin is not None
+        self.proc.stdin.write(what + "\n")
+        self.proc.stdin.flush()
+        return self._line()
 
     def count(self) -> int:
-        with self._lock:
-            return self.from_host
+        return int(self._ask("count"))
+
+    def worst_gaps_ms(self) -> dict[str, Any]:
+        """The 3 longest gaps between the host's datagrams, as (gap ms, s since the first),
+        by the kernel's arrival stamps and by the relay's reads (the board sees the latter:
+        a gap in the reads that is not in the arrivals says the relay was held off)."""
+        return {**json.loads(self._ask("gaps")), "relay": self.realtime}
 
     def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self.front.close()
-        self.back.close()
+        if self.proc.poll() is None:
+            assert self.proc.stdin is not None
+            self.proc.stdin.close()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
 
 
 def start_emulator(board_port: int = 0, vega_port: int = 0) -> tuple[subprocess.Popen[str], Any]:
     cmd = [sys.executable, "-m", "service.cli", "emulate", "--duration-s", "180"]
     cmd += ["--board-port", str(board_port), "--vega-port", str(vega_port)]
+    cmd += ["--watchdog-ms", str(WATCHDOG_MS)]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
     assert proc.stdout is not None
     return proc, json.loads(proc.stdout.readline())
@@ -203,16 +174,16 @@ def _timing_report(
 def _attempt(tmp_path: Path) -> None:
     tmp_path.mkdir(parents=True)
     emu, ends = start_emulator()
+    assert ends["watchdog_ms"] == WATCHDOG_MS, ends
     board_port, vega_port = _port(ends["board"]), _port(ends["tracker"])
     relay = CountingRelay(("127.0.0.1", board_port))
     rom = tmp_path / "base_marker.rom"
     rom.write_bytes(bytes(range(256)) * 2)
     cfg = tmp_path / "hw.toml"
-    cfg.write_text(
-        SCENARIO
-        + f'\n[hardware]\nboard = "udp://127.0.0.1:{relay.address[1]}"\n'
-        + f'tracker = "ndi://127.0.0.1:{vega_port}"\nrom = "{rom}"\n'
+    hardware = HARDWARE.format(
+        board_port=relay.address[1], vega_port=vega_port, rom=rom, watchdog_ms=WATCHDOG_MS
     )
+    cfg.write_text(SCENARIO + hardware)
     port_file = tmp_path / "port.json"
     env = dict(os.environ, CONTIQ_TOKEN=TOKEN)
     server = subprocess.Popen(

@@ -23,6 +23,7 @@ def test_emulate_reports_its_grants_and_its_figures_on_sigterm(realtime: bool) -
         assert proc.stdout is not None
         hello = json.loads(proc.stdout.readline())
         assert hello["board"].startswith("udp://") and hello["tracker"].startswith("ndi://")
+        assert hello["watchdog_ms"] == 20.0  # hardware.board_watchdog_ms's default
         grants = " | ".join(hello["realtime"])
         if realtime:
             # Granted or refused, it is said (the machine decides which).
@@ -53,3 +54,25 @@ def test_emulate_reports_its_grants_and_its_figures_on_sigterm(realtime: bool) -
     else:
         assert s["thread_priorities"] == {}
     assert len(s["gc"]["collections"]) == 3 and len(s["gc"]["max_ms"]) == 3
+
+
+def test_emulate_takes_the_boards_watchdog_and_refuses_a_bad_one() -> None:
+    base = [sys.executable, "-m", "service.cli", "emulate", "--board-port", "0"]
+    base += ["--vega-port", "0", "--duration-s", "60", "--no-realtime"]
+    proc = subprocess.Popen(
+        [*base, "--watchdog-ms", "60"], cwd=ROOT, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert proc.stdout is not None
+        assert json.loads(proc.stdout.readline())["watchdog_ms"] == 60.0
+        proc.send_signal(signal.SIGTERM)
+        proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    for bad in ("nan", "0", "-5", "1e9"):
+        r = subprocess.run([*base, "--watchdog-ms", bad], cwd=ROOT, capture_output=True, text=True)
+        assert r.returncode == 2, (bad, r.stdout, r.stderr)
+        assert "--watchdog-ms must be in [0.1, 10000] ms" in r.stderr, r.stderr
+        assert r.stdout == ""  # nothing served
