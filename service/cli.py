@@ -8,6 +8,8 @@ import gc
 import itertools
 import json
 import math
+import os
+import select
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
@@ -152,6 +154,9 @@ EXIT_DONE = 0
 EXIT_INVALID_INPUT = 2
 EXIT_DEVICE = 3
 EXIT_FAULT = 4
+#: Standard output's reader went away (``| head``): 128 + SIGPIPE, as a shell reports a
+#: program that the signal ended.
+EXIT_PIPE = 141
 #: A run stopped by SIGINT / SIGTERM (it braked to rest, held, and printed its summary).
 EXIT_SIGNAL = {"SIGINT": 130, "SIGTERM": 143}
 
@@ -799,12 +804,30 @@ def main(argv: Sequence[str] | None = None) -> int:
     except _INPUT_OS_ERRORS as exc:  # a file named in the scenario or on the command line
         print(f"contiq: error: {exc}", file=sys.stderr)
         return EXIT_INVALID_INPUT
+    except BrokenPipeError as exc:
+        if _stdout_closed():  # `contiq ... | head`: the reader has what it wanted
+            # Nothing more can reach it, and the interpreter's last flush must not fail.
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return EXIT_PIPE
+        print(f"contiq: device error: {exc}", file=sys.stderr)  # a device's socket
+        return EXIT_DEVICE
     except OSError as exc:  # sockets, devices: the hardware path
         print(f"contiq: device error: {exc}", file=sys.stderr)
         return EXIT_DEVICE
     except ValueError as exc:
         print(f"contiq: error: {exc}", file=sys.stderr)
         return EXIT_INVALID_INPUT
+
+
+def _stdout_closed() -> bool:
+    """Whether standard output is a pipe whose reader has gone (Linux reports POLLERR on
+    the writing end then), as opposed to a device's socket that broke."""
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(ev & select.POLLERR for _, ev in poller.poll(0))
+    except (AttributeError, OSError, ValueError):
+        return False
 
 
 _INPUT_OS_ERRORS = (FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError)

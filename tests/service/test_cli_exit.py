@@ -102,3 +102,41 @@ def test_a_calibration_with_a_blind_tracker_stops_the_run(
     assert main(["run", path]) == 3
     err = capsys.readouterr().err
     assert "motion calibration: no hysteresis width measured for slider 2 (0 tracker" in err
+
+
+def test_a_reader_that_went_away_is_not_a_device_error() -> None:
+    """``contiq vertices | head -1``: standard output's reader closes first; the command
+    stops quietly with 141 (128 + SIGPIPE), not "device error" and 3."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[2]
+    r, w = os.pipe()
+    os.close(r)  # the reader is gone before the first line
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "service.cli", "vertices"],
+            cwd=root,
+            stdout=w,
+            stderr=subprocess.PIPE,
+            text=True,
+            timeout=120,
+        )
+    finally:
+        os.close(w)
+    assert proc.returncode == 141, proc.stderr
+    assert proc.stderr == ""  # neither "device error" nor the interpreter's failed flush
+
+
+def test_a_devices_broken_pipe_is_still_a_device_error(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import service.cli as cli
+
+    def broken(args: object) -> int:
+        raise BrokenPipeError(32, "Broken pipe")  # a device's socket, stdout is fine
+
+    monkeypatch.setattr(cli, "_cmd_vertices", broken)
+    assert cli.main(["vertices"]) == cli.EXIT_DEVICE
+    assert "contiq: device error: [Errno 32] Broken pipe" in capsys.readouterr().err
