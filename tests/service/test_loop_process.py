@@ -10,6 +10,7 @@ import os
 import re
 import signal
 import socket
+import struct
 import threading
 import time
 from multiprocessing.shared_memory import SharedMemory
@@ -257,6 +258,59 @@ def test_snapshots_and_records_cross_the_channels_exactly() -> None:
         shm.close()
         shm.unlink()
     engine.shutdown()
+
+
+def test_a_writer_held_off_mid_write_is_waited_for_then_the_last_snapshot_serves() -> None:
+    """The loop process held off between its two sequence stores (by a thread of its own
+    holding the interpreter lock, or by the machine) must not read as "no cycle yet": a
+    reader with no snapshot waits for it, one with a snapshot serves that one."""
+    from service.api.engine import CommandError
+    from service.api.loop_process import ProcessEngine
+
+    engine = _snapshot_for_codec()
+    snap = engine.snapshot
+    shm = SharedMemory(create=True, size=64 * 1024)
+    writer, reader = SnapshotSlot(shm), SnapshotSlot(SharedMemory(name=shm.name))
+    proxy = ProcessEngine.__new__(ProcessEngine)  # the parent's side alone, no process
+    proxy._shm, proxy._slot, proxy._dead = reader.shm, reader, None
+    proxy._cached, proxy._decoder = None, SnapshotDecoder()
+
+    def hold_mid_write() -> int:
+        seq = writer.seq + 1  # what write() stores first: odd
+        struct.pack_into("<Q", writer.buf, 0, seq)
+        return seq
+
+    def finish(seq: int) -> None:
+        struct.pack_into("<Q", writer.buf, 0, seq + 1)
+
+    try:
+        assert not reader.written
+        with pytest.raises(CommandError, match="has not run a cycle yet"):
+            _ = proxy.snapshot
+        assert writer.write(SnapshotEncoder().encode(snap))
+        seq = hold_mid_write()
+        assert reader.written
+        t0 = time.monotonic()
+        assert reader.read(wait_s=0.05) is None  # within its budget: not a consistent copy
+        assert time.monotonic() - t0 >= 0.05
+        # No snapshot yet on the reader's side: it waits, and gets the write once it ends.
+        threading.Timer(0.1, finish, args=(seq,)).start()
+        got = proxy.snapshot
+        assert got.mode == snap.mode
+        np.testing.assert_array_equal(got.record.chi, snap.record.chi)
+        # Held off again: the snapshot it has serves, at once.
+        writer.seq = seq + 1
+        hold_mid_write()
+        t0 = time.monotonic()
+        again = proxy.snapshot
+        assert time.monotonic() - t0 < 0.4 and again.mode == snap.mode
+    finally:
+        reader.buf = memoryview(b"")
+        reader.shm.close()
+        writer.buf = memoryview(b"")
+        shm.close()
+        shm.unlink()
+        engine.shutdown()
 
 
 def test_the_process_design_is_the_default() -> None:
