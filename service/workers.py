@@ -12,14 +12,20 @@ import importlib
 import multiprocessing
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import contextmanager
+from typing import Any
 
 #: What a point needs in a worker (``execute.evaluate`` and ``runner.run_scenario``).
 WORKER_MODULES = ("service.experiments.execute", "service.runner")
+
+
+#: How long (s) after an interruption was dropped inside a finalizer it is sent again.
+REDELIVER_S = 0.005
 
 
 class Interrupted(KeyboardInterrupt):
@@ -53,19 +59,48 @@ def stop_on_signals() -> Iterator[None]:
         return
     signums = (signal.SIGINT, signal.SIGTERM)
     raised = False
+    active = True
+    # A signal whose Interrupted a finalizer dropped (see unraisable), not yet delivered.
+    pending: int | None = None
 
     def handler(signum: int, frame: object) -> None:
-        nonlocal raised
+        nonlocal raised, pending
         if not raised:
-            raised = True
+            raised, pending = True, None
             raise Interrupted(signum)
 
+    def redeliver() -> None:
+        if active and pending is not None:
+            signal.raise_signal(pending)
+
+    previous_hook = sys.unraisablehook
+
+    def unraisable(info: Any) -> None:
+        # Raised inside a finalizer (a __del__ the collector ran: llvmlite's, while numba
+        # loads its kernels), where Python reports the exception and drops it: the command
+        # went on and ended with 0. Sent again a moment later (from a thread, so not inside
+        # this finalizer), it lands in what the main thread runs then.
+        nonlocal raised, pending
+        exc = info.exc_value
+        if isinstance(exc, Interrupted):
+            raised, pending = False, exc.signum
+            timer = threading.Timer(REDELIVER_S, redeliver)
+            timer.daemon = True
+            timer.start()
+            return
+        previous_hook(info)
+
     previous = {s: signal.signal(s, handler) for s in signums}
+    sys.unraisablehook = unraisable
     try:
         yield
     finally:
+        active = False
+        sys.unraisablehook = previous_hook
         for s, h in previous.items():
             signal.signal(s, h)
+    if pending is not None:  # the body ended before the signal was sent again
+        raise Interrupted(pending)
 
 
 def _exit_with_parent(parent_pid: int) -> None:
