@@ -89,9 +89,6 @@ log = logging.getLogger("contiq.api")
 #: Bytes of the shared snapshot slot (a snapshot is ~1-2 kB; the move's info and the
 #: constraints are the variable part).
 SNAPSHOT_BYTES = 256 * 1024
-#: How long (s) a reader with no earlier snapshot waits for the writer to finish one (a
-#: loop process held off mid-write, by another of its threads or by the machine).
-SNAPSHOT_WAIT_S = 0.5
 #: How often (s) the loop process sends its timing statistics.
 STATS_EVERY_S = 0.1
 #: How long (s) a stopping loop brakes at most before it disables regardless.
@@ -136,37 +133,24 @@ class SnapshotSlot:
         struct.pack_into("<Q", buf, 0, self.seq)
         return True
 
-    @property
-    def written(self) -> bool:
-        """Whether the writer has begun a first write."""
-        buf = self.buf
-        return len(buf) >= _SEQ.size and _SEQ.unpack_from(buf, 0)[0] != 0
-
-    def read(self, wait_s: float = 0.0) -> tuple[int, bytes] | None:
+    def read(self) -> tuple[int, bytes] | None:
         """(sequence number, data) of a consistent copy; None before the first write, or if
-        the writer was mid-write through 1000 quick retries and then ``wait_s`` (s) more."""
+        the writer stayed mid-write through 1000 quick retries (held off, by another of its
+        threads or by the machine: the caller falls back on the copy it has)."""
         buf = self.buf
-        deadline: float | None = None
-        while True:
-            if len(buf) < _SEQ.size:  # released (the service is shutting down)
+        if len(buf) < _SEQ.size:  # released (the service is shutting down)
+            return None
+        for _ in range(1000):
+            s1, n = _SEQ.unpack_from(buf, 0)
+            if s1 == 0:
                 return None
-            for _ in range(1000):
-                s1, n = _SEQ.unpack_from(buf, 0)
-                if s1 == 0:
-                    return None
-                if s1 & 1 or n > self.capacity:
-                    time.sleep(0)
-                    continue
-                data = bytes(buf[_SEQ.size : _SEQ.size + n])
-                if struct.unpack_from("<Q", buf, 0)[0] == s1:
-                    return s1, data
-            now = time.monotonic()
-            if deadline is None:
-                deadline = now + wait_s
-            if now >= deadline:
-                return None
-            time.sleep(0.0005)
-            buf = self.buf
+            if s1 & 1 or n > self.capacity:
+                time.sleep(0)
+                continue
+            data = bytes(buf[_SEQ.size : _SEQ.size + n])
+            if struct.unpack_from("<Q", buf, 0)[0] == s1:
+                return s1, data
+        return None
 
 
 # --- snapshot encoding (fast: marshal of plain values, arrays as bytes) -------------------
@@ -523,6 +507,15 @@ class ProcessEngine(MovePlanner):
     def start(self, timeout_s: float = 10.0) -> None:
         """Wait for the loop's first snapshot, then watch the process (dead or hung →
         FAULT)."""
+        self._keep_first_snapshot(timeout_s)
+        self._last_seq_t = time.monotonic()
+        self._monitor = threading.Thread(target=self._watch, name="contiq-loop-watch", daemon=True)
+        self._monitor.start()
+
+    def _keep_first_snapshot(self, timeout_s: float) -> None:
+        """Wait for the loop's first consistent snapshot and keep it: every request the
+        server answers comes after this, so a reader that finds the writer mid-write
+        always has a snapshot to fall back on (with none, that read as "no cycle yet")."""
         deadline = time.monotonic() + timeout_s
         while (got := self._slot.read()) is None:
             if self._dead is not None or not self.proc.is_alive():
@@ -530,11 +523,7 @@ class ProcessEngine(MovePlanner):
             if time.monotonic() > deadline:
                 raise RuntimeError("the servo loop did not start")
             time.sleep(0.01)
-        # Kept: a reader that later finds the writer mid-write has this to fall back on.
         self._cached = (got[0], self._decoder.decode(got[1]))
-        self._last_seq_t = time.monotonic()
-        self._monitor = threading.Thread(target=self._watch, name="contiq-loop-watch", daemon=True)
-        self._monitor.start()
 
     def forward_signal(self, signum: int) -> None:
         """Hand a shutdown signal straight to the loop process (it brakes from its next
@@ -732,15 +721,6 @@ class ProcessEngine(MovePlanner):
     def snapshot(self) -> Snapshot:
         got = self._slot.read() if self._shm is not None else None
         cached = self._cached
-        if got is None and cached is None and self._shm is not None and self._slot.written:
-            # Nothing to fall back on: wait for the writer to finish (it may be held off).
-            got = self._slot.read(SNAPSHOT_WAIT_S)
-            if got is None:
-                raise CommandError(
-                    503,
-                    f"the servo loop's snapshot stayed mid-write for {SNAPSHOT_WAIT_S:g} s "
-                    "(the loop process is held off)",
-                )
         if got is None:
             if cached is None:
                 raise CommandError(503, "the servo loop has not run a cycle yet")

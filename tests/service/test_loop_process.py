@@ -262,8 +262,10 @@ def test_snapshots_and_records_cross_the_channels_exactly() -> None:
 
 def test_a_writer_held_off_mid_write_is_waited_for_then_the_last_snapshot_serves() -> None:
     """The loop process held off between its two sequence stores (by a thread of its own
-    holding the interpreter lock, or by the machine) must not read as "no cycle yet": a
-    reader with no snapshot waits for it, one with a snapshot serves that one."""
+    holding the interpreter lock, or by the machine) must not read as "no cycle yet": the
+    start-up waits for the write and keeps it, and a later reader serves that one."""
+    import types
+
     from service.api.engine import CommandError
     from service.api.loop_process import ProcessEngine
 
@@ -274,6 +276,7 @@ def test_a_writer_held_off_mid_write_is_waited_for_then_the_last_snapshot_serves
     proxy = ProcessEngine.__new__(ProcessEngine)  # the parent's side alone, no process
     proxy._shm, proxy._slot, proxy._dead = reader.shm, reader, None
     proxy._cached, proxy._decoder = None, SnapshotDecoder()
+    proxy.proc = types.SimpleNamespace(is_alive=lambda: True)
 
     def hold_mid_write() -> int:
         seq = writer.seq + 1  # what write() stores first: odd
@@ -284,17 +287,16 @@ def test_a_writer_held_off_mid_write_is_waited_for_then_the_last_snapshot_serves
         struct.pack_into("<Q", writer.buf, 0, seq + 1)
 
     try:
-        assert not reader.written
         with pytest.raises(CommandError, match="has not run a cycle yet"):
             _ = proxy.snapshot
         assert writer.write(SnapshotEncoder().encode(snap))
         seq = hold_mid_write()
-        assert reader.written
-        t0 = time.monotonic()
-        assert reader.read(wait_s=0.05) is None  # within its budget: not a consistent copy
-        assert time.monotonic() - t0 >= 0.05
-        # No snapshot yet on the reader's side: it waits, and gets the write once it ends.
+        assert reader.read() is None  # not a consistent copy while the writer is held
+        # The start-up waits for the write to end, and keeps it.
         threading.Timer(0.1, finish, args=(seq,)).start()
+        t0 = time.monotonic()
+        proxy._keep_first_snapshot(5.0)
+        assert time.monotonic() - t0 >= 0.09
         got = proxy.snapshot
         assert got.mode == snap.mode
         np.testing.assert_array_equal(got.record.chi, snap.record.chi)
