@@ -59,7 +59,6 @@ def stop_on_signals() -> Iterator[None]:
         return
     signums = (signal.SIGINT, signal.SIGTERM)
     raised = False
-    active = True
     # A signal whose Interrupted a finalizer dropped (see unraisable), not yet delivered.
     pending: int | None = None
 
@@ -70,7 +69,7 @@ def stop_on_signals() -> Iterator[None]:
             raise Interrupted(signum)
 
     def redeliver() -> None:
-        if active and pending is not None:
+        if pending is not None:  # None once delivered, or once the scope has ended
             signal.raise_signal(pending)
 
     previous_hook = sys.unraisablehook
@@ -95,12 +94,12 @@ def stop_on_signals() -> Iterator[None]:
     try:
         yield
     finally:
-        active = False
+        late, pending = pending, None
         sys.unraisablehook = previous_hook
         for s, h in previous.items():
             signal.signal(s, h)
-    if pending is not None:  # the body ended before the signal was sent again
-        raise Interrupted(pending)
+    if late is not None:  # the body ended before the signal was sent again
+        raise Interrupted(late)
 
 
 def _exit_with_parent(parent_pid: int) -> None:
